@@ -1,0 +1,2 @@
+//! Arbitrates steering and braking commands into key presses
+fn main() {}

@@ -1,0 +1,2 @@
+//! Braking process: MobileNet-SSD vehicle detection and the brake decision
+fn main() {}

@@ -1,0 +1,1 @@
+//! Shared model loading (tract-onnx), input preparation from ONNX metadata, timing

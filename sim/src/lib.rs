@@ -1,0 +1,1 @@
+//! dualdrive's driving world: a deterministic CPU-rendered simulator

@@ -1,0 +1,2 @@
+//! Steering process: PilotNet on every newest frame
+fn main() {}

@@ -1,0 +1,2 @@
+//! Starts, watches and restarts the dualdrive processes
+fn main() {}

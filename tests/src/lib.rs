@@ -1,0 +1,1 @@
+//! Helpers for dualdrive's cross-process system tests.
