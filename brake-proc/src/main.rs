@@ -1,2 +1,605 @@
-//! Braking process: MobileNet-SSD vehicle detection and the brake decision
-fn main() {}
+//! Braking process: MobileNet-SSD vehicle detection on every newest frame and the brake decision.
+//!
+//! Waits for frames in an iceoryx2 WaitSet, always takes the newest one (counting the frames it
+//! never looked at), runs the detector (exported without NMS) with tract, decodes and suppresses
+//! boxes in Rust, keeps in-lane vehicles and decides the brake in the paper's or the geometric
+//! mode. Publishes one `BrakeCommand` per processed frame.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use brake_proc::ttc::TrackConfig;
+use brake_proc::{
+    generate_anchors, vehicle_mask, Camera, Decider, DecisionConfig, Detection, EstimateConfig,
+    LaneRegion, PostConfig, Postprocessor, Tracker, DEFAULT_VEHICLE_CLASSES,
+};
+use clap::Parser;
+use inference::{
+    elapsed_us, run_frame_loop, Every, Expect, ExpectedOutput, LatencyWindow, Model, ModelFile,
+    Optimisation, Preprocessor, Task, Wake,
+};
+use schemas::text::FixedText;
+use schemas::{BrakeCommand, BrakeMode, CommandStatus, Frame, SCHEMA_VERSION};
+
+const DEFAULT_MODEL: &str = "models/detector.onnx";
+
+/// Braking process of dualdrive: reads camera frames from the frame-server over iceoryx2, runs an
+/// SSD vehicle detector (ONNX without NMS: cls_logits [1,A,C], bbox_regression [1,A,4]) on the
+/// newest one, keeps the vehicles in the ego lane and publishes a brake command (0..1) per
+/// processed frame. Logging follows RUST_LOG (default "info").
+///
+/// Coordinates of the lane region are normalised image coordinates: x 0 = left edge, 1 = right
+/// edge; y 0 = top, 1 = bottom. A vehicle is in the lane when the bottom-centre of its box is
+/// inside the trapezoid.
+#[derive(Debug, Parser)]
+#[command(version, about, long_about)]
+struct Args {
+    /// ONNX detector (dualdrive metadata with classes and anchors). A relative path is taken from
+    /// the current directory; the default is also looked up next to the repository the binary
+    /// was built in.
+    #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_BRAKE_MODEL")]
+    model: PathBuf,
+
+    /// How tract optimises the plan: plain, nhwc (channels-last convolutions, checked against
+    /// plain at start) or auto (build both, check they agree, keep the faster).
+    #[arg(long, value_enum, default_value_t = Plan::Auto)]
+    plan: Plan,
+
+    /// Braking rule: paper (a confident in-lane vehicle means "too close": brake 1) or geometric
+    /// (ground-plane distance and time to collision against speed-dependent thresholds, graded).
+    #[arg(long, value_enum, default_value_t = Mode::Geometric)]
+    brake_mode: Mode,
+
+    /// Softmax score above which a detection is kept.
+    #[arg(long, default_value_t = 0.5)]
+    score_threshold: f32,
+
+    /// IoU above which a lower-scored box of the same class is suppressed (per-class NMS).
+    #[arg(long, default_value_t = 0.45)]
+    nms_iou: f32,
+
+    /// Comma list of class names (from the model's dualdrive.classes) that count as vehicles.
+    #[arg(long, value_delimiter = ',', default_value = DEFAULT_VEHICLE_CLASSES)]
+    vehicle_classes: Vec<String>,
+
+    /// Paper mode: confidence at or above which the most confident in-lane vehicle is "too
+    /// close".
+    #[arg(long, default_value_t = 0.8)]
+    paper_threshold: f32,
+
+    /// Lane region: y of the top edge (normalised, 0 = top of the image).
+    #[arg(long, default_value_t = 0.45)]
+    lane_top_y: f32,
+
+    /// Lane region: left,right x of the top edge (normalised).
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.45, 0.55])]
+    lane_top_x: Vec<f32>,
+
+    /// Lane region: y of the bottom edge (normalised, 1 = bottom of the image).
+    #[arg(long, default_value_t = 1.0)]
+    lane_bottom_y: f32,
+
+    /// Lane region: left,right x of the bottom edge (normalised).
+    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.1, 0.9])]
+    lane_bottom_x: Vec<f32>,
+
+    /// Camera height above the road in metres, used when the frame does not carry its camera.
+    #[arg(long, default_value_t = 1.2)]
+    camera_height_m: f32,
+
+    /// Camera downward pitch in degrees (positive looks down), used when the frame does not carry
+    /// its camera.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    camera_pitch_deg: f32,
+
+    /// Horizontal field of view in degrees (gives the focal length, centred principal point),
+    /// used when the frame does not carry its camera.
+    #[arg(long, default_value_t = 70.0)]
+    camera_hfov_deg: f32,
+
+    /// Nominal car width in metres, for the box-width distance cross-check.
+    #[arg(long, default_value_t = 1.8)]
+    car_width_m: f32,
+
+    /// Largest ratio between the ground-plane and the width distance that still counts as
+    /// agreement (they are averaged); beyond it the nearer one is used.
+    #[arg(long, default_value_t = 1.5)]
+    estimate_tolerance: f32,
+
+    /// Ego speed in m/s, used when the frame does not carry it.
+    #[arg(long, default_value_t = 15.0)]
+    speed_mps: f32,
+
+    /// Geometric mode: gap in metres that always means full braking (at standstill).
+    #[arg(long, default_value_t = 3.0)]
+    min_gap_m: f32,
+
+    /// Geometric mode: full braking at or below min-gap + speed × this many seconds.
+    #[arg(long, default_value_t = 0.5)]
+    headway_full_s: f32,
+
+    /// Geometric mode: braking starts below 1.5 × min-gap + speed × this many seconds.
+    #[arg(long, default_value_t = 1.5)]
+    headway_start_s: f32,
+
+    /// Geometric mode: full braking at or below this time to collision (s).
+    #[arg(long, default_value_t = 1.5)]
+    ttc_full_s: f32,
+
+    /// Geometric mode: braking starts below this time to collision (s).
+    #[arg(long, default_value_t = 3.0)]
+    ttc_start_s: f32,
+
+    /// Seconds of distance history fitted for the closing speed.
+    #[arg(long, default_value_t = 0.6)]
+    ttc_window_s: f32,
+
+    /// Name of this process's iceoryx2 node.
+    #[arg(long, default_value = "brake-proc")]
+    node_name: String,
+
+    /// Seconds between rate/latency summaries in the log (0 = never).
+    #[arg(long, default_value_t = 5.0)]
+    summary_secs: f64,
+
+    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries.
+    #[arg(long, default_value_t = 100)]
+    tick_ms: u64,
+
+    /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
+    /// (no iceoryx2).
+    #[arg(long, value_name = "N")]
+    bench: Option<usize>,
+
+    /// Log JSON lines instead of text.
+    #[arg(long)]
+    log_json: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Plan {
+    Plain,
+    Nhwc,
+    Auto,
+}
+
+impl From<Plan> for Optimisation {
+    fn from(plan: Plan) -> Self {
+        match plan {
+            Plan::Plain => Optimisation::Plain,
+            Plan::Nhwc => Optimisation::ConvNhwc,
+            Plan::Auto => Optimisation::Auto,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Mode {
+    Paper,
+    Geometric,
+}
+
+impl From<Mode> for BrakeMode {
+    fn from(mode: Mode) -> Self {
+        match mode {
+            Mode::Paper => BrakeMode::Paper,
+            Mode::Geometric => BrakeMode::Geometric,
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    inference::process::init_tracing(args.log_json);
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("brake-proc: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// The loaded detector with its post-processing.
+struct Detector {
+    model: Model,
+    prep: Preprocessor,
+    post: Postprocessor,
+}
+
+fn load_detector(args: &Args) -> Result<Detector> {
+    let path = inference::process::resolve_model_path(&args.model, DEFAULT_MODEL);
+    let file = ModelFile::read(&path).context("cannot use the detector model")?;
+    let meta = file.metadata();
+    if meta.task != Task::Detection {
+        anyhow::bail!(
+            "cannot use the detector model: model {}: wrong kind of model: metadata dualdrive.task is {:?} \
+             with outputs {}; brake-proc needs task \"detection\" with outputs cls_logits [1,A,C] and \
+             bbox_regression [1,A,4]",
+            path.display(),
+            meta.task.name(),
+            file.declared_outputs().join(", ")
+        );
+    }
+    let detection = meta
+        .detection()
+        .map_err(|e| anyhow::anyhow!("model {}: {e}", path.display()))
+        .context("cannot use the detector model")?;
+    let anchors = generate_anchors(&detection.anchors);
+    let classes = detection.classes.len();
+    let expect = Expect {
+        task: Task::Detection,
+        outputs: vec![
+            ExpectedOutput {
+                name: Some("cls_logits".to_string()),
+                shape: vec![1, anchors.len(), classes],
+            },
+            ExpectedOutput {
+                name: Some("bbox_regression".to_string()),
+                shape: vec![1, anchors.len(), 4],
+            },
+        ],
+    };
+    let mask = vehicle_mask(&detection.classes, &args.vehicle_classes)
+        .map_err(|e| anyhow::anyhow!("model {}: {e}", path.display()))
+        .context("cannot use the detector model")?;
+    let model = file
+        .into_model(&expect, args.plan.into())
+        .context("cannot use the detector model")?;
+    let prep = Preprocessor::new(&model.metadata().input);
+    let post = Postprocessor::new(
+        anchors,
+        detection.box_coder_weights,
+        mask,
+        PostConfig {
+            score_threshold: args.score_threshold,
+            iou_threshold: args.nms_iou,
+            ..PostConfig::default()
+        },
+    );
+    tracing::info!(
+        classes = %detection.classes.join(","),
+        anchors = post.anchors().len(),
+        "detector ready"
+    );
+    Ok(Detector { model, prep, post })
+}
+
+fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> {
+    let in_unit = |name: &str, v: f32| -> Result<()> {
+        anyhow::ensure!(
+            (0.0..=1.0).contains(&v),
+            "--{name} is {v}, expected a value in [0, 1]"
+        );
+        Ok(())
+    };
+    in_unit("score-threshold", args.score_threshold)?;
+    in_unit("nms-iou", args.nms_iou)?;
+    in_unit("paper-threshold", args.paper_threshold)?;
+    let positive = |name: &str, v: f32| -> Result<()> {
+        anyhow::ensure!(v.is_finite() && v > 0.0, "--{name} is {v}, expected a positive number");
+        Ok(())
+    };
+    positive("camera-height-m", args.camera_height_m)?;
+    positive("camera-hfov-deg", args.camera_hfov_deg)?;
+    anyhow::ensure!(
+        args.camera_hfov_deg < 179.0,
+        "--camera-hfov-deg is {}, expected less than 179",
+        args.camera_hfov_deg
+    );
+    positive("car-width-m", args.car_width_m)?;
+    positive("ttc-window-s", args.ttc_window_s)?;
+    anyhow::ensure!(
+        args.estimate_tolerance >= 1.0,
+        "--estimate-tolerance is {}, expected at least 1",
+        args.estimate_tolerance
+    );
+    anyhow::ensure!(
+        args.speed_mps.is_finite() && args.speed_mps >= 0.0,
+        "--speed-mps is {}, expected a speed of 0 or more",
+        args.speed_mps
+    );
+    anyhow::ensure!(
+        args.ttc_full_s < args.ttc_start_s,
+        "--ttc-full-s ({}) must be below --ttc-start-s ({})",
+        args.ttc_full_s,
+        args.ttc_start_s
+    );
+    anyhow::ensure!(
+        args.headway_full_s < args.headway_start_s,
+        "--headway-full-s ({}) must be below --headway-start-s ({})",
+        args.headway_full_s,
+        args.headway_start_s
+    );
+    let lane = LaneRegion {
+        top_y: args.lane_top_y,
+        top_left_x: args.lane_top_x[0],
+        top_right_x: args.lane_top_x[1],
+        bottom_y: args.lane_bottom_y,
+        bottom_left_x: args.lane_bottom_x[0],
+        bottom_right_x: args.lane_bottom_x[1],
+    }
+    .validated()?;
+    let decision = DecisionConfig {
+        mode: args.brake_mode.into(),
+        paper_threshold: args.paper_threshold,
+        min_gap_m: args.min_gap_m,
+        headway_full_s: args.headway_full_s,
+        headway_start_s: args.headway_start_s,
+        ttc_full_s: args.ttc_full_s,
+        ttc_start_s: args.ttc_start_s,
+        estimate: EstimateConfig {
+            car_width_m: args.car_width_m,
+            tolerance: args.estimate_tolerance,
+        },
+    };
+    let track = TrackConfig {
+        window_s: args.ttc_window_s,
+        ..TrackConfig::default()
+    };
+    Ok((lane, decision, track))
+}
+
+/// The camera of this frame: its own when the source knows it, else the configured one.
+fn frame_camera(frame: &Frame, args: &Args) -> Camera {
+    let c = &frame.camera;
+    let (w, h) = (frame.width as f32, frame.height as f32);
+    if c.known != 0 {
+        let camera = Camera {
+            width_px: w,
+            height_px: h,
+            fx: c.fx,
+            fy: c.fy,
+            cx: c.cx,
+            cy: c.cy,
+            height_m: c.height_m,
+            pitch_rad: c.pitch_rad,
+        };
+        if camera.is_usable() {
+            return camera;
+        }
+    }
+    Camera::from_hfov(
+        w,
+        h,
+        args.camera_hfov_deg,
+        args.camera_height_m,
+        args.camera_pitch_deg.to_radians(),
+    )
+}
+
+struct Stats {
+    window_start: Instant,
+    processed: u64,
+    skipped: u64,
+    invalid: u64,
+    braking: u64,
+    inference: LatencyWindow,
+    post: LatencyWindow,
+    capture_to_publish: LatencyWindow,
+    total_processed: u64,
+    total_skipped: u64,
+}
+
+impl Stats {
+    fn new() -> Self {
+        Self {
+            window_start: Instant::now(),
+            processed: 0,
+            skipped: 0,
+            invalid: 0,
+            braking: 0,
+            inference: LatencyWindow::new(4096),
+            post: LatencyWindow::new(4096),
+            capture_to_publish: LatencyWindow::new(4096),
+            total_processed: 0,
+            total_skipped: 0,
+        }
+    }
+
+    fn log(&mut self) {
+        let secs = self.window_start.elapsed().as_secs_f64();
+        let inf = self.inference.take();
+        let post = self.post.take();
+        let e2e = self.capture_to_publish.take();
+        tracing::info!(
+            fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
+            processed = self.processed,
+            skipped = self.skipped,
+            invalid = self.invalid,
+            braking = self.braking,
+            inference_p50_us = inf.p50,
+            inference_p99_us = inf.p99,
+            post_p50_us = post.p50,
+            capture_to_publish_p50_us = e2e.p50,
+            capture_to_publish_p99_us = e2e.p99,
+            total_processed = self.total_processed,
+            total_skipped = self.total_skipped,
+            "braking summary"
+        );
+        self.window_start = Instant::now();
+        self.processed = 0;
+        self.skipped = 0;
+        self.invalid = 0;
+        self.braking = 0;
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let (lane, decision_config, track_config) = check_args(&args)?;
+    let mut detector = load_detector(&args)?;
+    let model_name = FixedText::<32>::new(detector.model.name());
+
+    if let Some(runs) = args.bench {
+        let summary = inference::process::bench(&mut detector.model, &mut detector.prep, runs)
+            .context("benchmark run failed")?;
+        println!(
+            "{} ({}): {} runs after warm-up, p50 {} us, p99 {} us, mean {:.0} us, max {} us",
+            detector.model.name(),
+            detector.model.plan_kind(),
+            summary.count,
+            summary.p50,
+            summary.p99,
+            summary.mean,
+            summary.max
+        );
+        return Ok(());
+    }
+
+    let mut decider = Decider::new(decision_config, lane, Tracker::new(track_config));
+    let running = inference::process::shutdown_flag()?;
+    let node = schemas::create_node(&args.node_name).context("cannot start iceoryx2")?;
+    let frames = schemas::frames(&node)?.subscriber()?;
+    let braking = schemas::braking(&node)?.publisher()?;
+    tracing::info!(
+        model = %detector.model.path().display(),
+        name = detector.model.name(),
+        mode = ?decider.config.mode,
+        "brake-proc ready, waiting for frames on {}",
+        schemas::FRAMES
+    );
+
+    let mut stats = Stats::new();
+    let mut summary = (args.summary_secs > 0.0)
+        .then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut detections: Vec<Detection> = Vec::with_capacity(256);
+    let mut warned = 0u64;
+
+    run_frame_loop(
+        &frames,
+        Duration::from_millis(args.tick_ms.max(1)),
+        &running,
+        |wake| -> Result<()> {
+            if let Wake::Frame { frame, skipped } = wake {
+                let mut command = BrakeCommand {
+                    version: SCHEMA_VERSION,
+                    status: CommandStatus::Invalid,
+                    frame_seq: frame.seq,
+                    frame_capture_ns: frame.capture_ns,
+                    publish_ns: 0,
+                    brake: 0.0,
+                    nearest_distance_m: f32::NAN,
+                    ttc_s: f32::INFINITY,
+                    confidence: 0.0,
+                    detections: 0,
+                    in_lane: 0,
+                    inference_us: 0,
+                    mode: decider.config.mode,
+                    frames_skipped: skipped,
+                    model_name,
+                };
+                stats.processed += 1;
+                stats.total_processed += 1;
+                stats.skipped += skipped;
+                stats.total_skipped += skipped;
+                match infer(&mut detector, frame, &mut command.inference_us, &mut detections) {
+                    Ok(()) => {
+                        let started = Instant::now();
+                        let camera = frame_camera(frame, &args);
+                        let speed = if frame.ego_speed_mps.is_finite() && frame.ego_speed_mps >= 0.0 {
+                            frame.ego_speed_mps
+                        } else {
+                            args.speed_mps
+                        };
+                        let time_s = frame.world_ns as f64 * 1e-9;
+                        let d = decider.decide(&detections, &camera, time_s, speed);
+                        stats.post.record(elapsed_us(started));
+                        command.status = CommandStatus::Valid;
+                        command.brake = d.brake;
+                        command.nearest_distance_m = d.distance_m;
+                        command.ttc_s = d.ttc_s;
+                        command.confidence = d.confidence;
+                        command.detections = d.detections;
+                        command.in_lane = d.in_lane;
+                        if d.brake > 0.0 {
+                            stats.braking += 1;
+                        }
+                    }
+                    Err(e) => {
+                        stats.invalid += 1;
+                        warned += 1;
+                        if warned <= 5 || warned % 100 == 0 {
+                            tracing::warn!(occurrence = warned, "frame {}: {e:#}: published as invalid", frame.seq);
+                        }
+                    }
+                }
+                stats.inference.record(command.inference_us);
+                command.publish_ns = schemas::monotonic_ns();
+                braking.send(command).context("cannot publish the brake command")?;
+                let us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
+                stats
+                    .capture_to_publish
+                    .record(u32::try_from(us).unwrap_or(u32::MAX));
+            }
+            if summary.as_mut().is_some_and(Every::due) {
+                stats.log();
+            }
+            Ok(())
+        },
+    )?;
+    stats.log();
+    tracing::info!("brake-proc stopped");
+    Ok(())
+}
+
+/// Prepares the frame, runs the detector and post-processes; a NaN/inf in the outputs makes the
+/// frame invalid (never a silent "no vehicle").
+fn infer(
+    detector: &mut Detector,
+    frame: &Frame,
+    inference_us: &mut u32,
+    detections: &mut Vec<Detection>,
+) -> Result<()> {
+    let Detector { model, prep, post } = detector;
+    model.fill_input(|input| prep.prepare_frame(frame, input))??;
+    let started = Instant::now();
+    model.run()?;
+    *inference_us = elapsed_us(started);
+    let (cls, boxes) = (model.output(0), model.output(1));
+    anyhow::ensure!(
+        cls.iter().chain(boxes).all(|v| v.is_finite()),
+        "detector output holds NaN/inf"
+    );
+    post.run(cls, boxes, detections);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn help_explains_every_flag() {
+        Args::command().debug_assert();
+        let help = Args::command().render_long_help().to_string();
+        for flag in [
+            "--model",
+            "--brake-mode",
+            "--nms-iou",
+            "--lane-top-x",
+            "--camera-pitch-deg",
+            "--speed-mps",
+            "--ttc-full-s",
+            "--bench",
+        ] {
+            assert!(help.contains(flag), "{flag} missing from --help");
+        }
+        assert!(help.contains(DEFAULT_MODEL));
+    }
+
+    #[test]
+    fn defaults_are_consistent() {
+        let args = Args::parse_from(["brake-proc"]);
+        let (lane, decision, _) = check_args(&args).expect("defaults valid");
+        assert_eq!(lane, LaneRegion::default());
+        assert_eq!(decision.mode, BrakeMode::Geometric);
+        let args = Args::parse_from(["brake-proc", "--lane-top-x", "0.6,0.4"]);
+        assert!(check_args(&args).is_err());
+        let args = Args::parse_from(["brake-proc", "--camera-pitch-deg", "-2", "--brake-mode", "paper"]);
+        assert_eq!(check_args(&args).unwrap().1.mode, BrakeMode::Paper);
+    }
+}

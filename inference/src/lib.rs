@@ -1,1 +1,52 @@
-//! Shared model loading (tract-onnx), input preparation from ONNX metadata, timing
+//! Shared model code for steer-proc and brake-proc: loading an ONNX model with tract-onnx and
+//! checking it against the `dualdrive.*` metadata contract (docs/interfaces.md), preparing the
+//! model input from a frame without per-frame allocation, and timing helpers.
+//!
+//! ```no_run
+//! use inference::{Expect, Model, Optimisation, Preprocessor};
+//! # fn frame() -> &'static schemas::Frame { unimplemented!() }
+//! let mut model = Model::load("models/pilotnet_modified.onnx", &Expect::steering(), Optimisation::Plain)?;
+//! let mut prep = Preprocessor::new(&model.metadata().input);
+//! model.fill_input(|input| prep.prepare_frame(frame(), input))??;
+//! model.run()?;
+//! let angle = model.output(0)[0];
+//! # Ok::<(), Box<dyn std::error::Error>>(())
+//! ```
+
+pub mod frames;
+pub mod metadata;
+pub mod model;
+pub mod prep;
+pub mod process;
+pub mod synthetic;
+pub mod timing;
+
+pub use metadata::{
+    AnchorSpec, DetectionMetadata, InputColor, InputSpec, MetadataError, ModelMetadata, Task,
+};
+pub use model::{
+    max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model, ModelFile,
+    Optimisation, RunError,
+};
+pub use frames::{run_frame_loop, FrameLoopError, SkipCounter, Wake};
+pub use prep::{ImageView, PrepError, Preprocessor};
+pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};
+
+/// Reads a raw little-endian f32 file (the `models/fixtures/*.f32` format).
+pub fn read_f32_file(path: impl AsRef<std::path::Path>) -> std::io::Result<Vec<f32>> {
+    let bytes = std::fs::read(path.as_ref())?;
+    if bytes.len() % 4 != 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "{}: {} bytes is not a whole number of f32 values",
+                path.as_ref().display(),
+                bytes.len()
+            ),
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}

@@ -1,2 +1,316 @@
-//! Steering process: PilotNet on every newest frame
-fn main() {}
+//! Steering process: PilotNet (or the modified PilotNet) on every newest frame.
+//!
+//! Waits for frames in an iceoryx2 WaitSet, always takes the newest one (counting the frames it
+//! never looked at), turns it into the model input as the model's ONNX metadata declares, runs the
+//! model with tract and publishes one `SteerCommand` per processed frame. A NaN/inf output is
+//! published as `CommandStatus::Invalid` with angle 0, never as a valid angle.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result};
+use clap::Parser;
+use inference::{
+    elapsed_us, run_frame_loop, Every, Expect, LatencyWindow, Model, Optimisation, Preprocessor,
+    Wake,
+};
+use schemas::text::FixedText;
+use schemas::{CommandStatus, Frame, SteerCommand, SCHEMA_VERSION};
+
+const DEFAULT_MODEL: &str = "models/pilotnet_modified.onnx";
+
+/// Steering process of dualdrive: reads camera frames from the frame-server over iceoryx2, runs a
+/// PilotNet ONNX model on the newest one and publishes a steering command (angle in [-1, 1],
+/// -1 = full left) per processed frame. Logging follows RUST_LOG (default "info").
+#[derive(Debug, Parser)]
+#[command(version, about, long_about = None)]
+struct Args {
+    /// ONNX steering model (dualdrive metadata, input 1,C,H,W, output [1,1]). A relative path is
+    /// taken from the current directory; the default is also looked up next to the repository
+    /// the binary was built in.
+    #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_STEER_MODEL")]
+    model: PathBuf,
+
+    /// How tract optimises the plan: plain (tract's default), nhwc (channels-last convolutions,
+    /// checked against plain at start) or auto (build both, keep the faster).
+    #[arg(long, value_enum, default_value_t = Plan::Plain)]
+    plan: Plan,
+
+    /// Name of this process's iceoryx2 node.
+    #[arg(long, default_value = "steer-proc")]
+    node_name: String,
+
+    /// Seconds between rate/latency summaries in the log (0 = never).
+    #[arg(long, default_value_t = 5.0)]
+    summary_secs: f64,
+
+    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries.
+    #[arg(long, default_value_t = 100)]
+    tick_ms: u64,
+
+    /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
+    /// (no iceoryx2).
+    #[arg(long, value_name = "N")]
+    bench: Option<usize>,
+
+    /// Log JSON lines instead of text.
+    #[arg(long)]
+    log_json: bool,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum Plan {
+    Plain,
+    Nhwc,
+    Auto,
+}
+
+impl From<Plan> for Optimisation {
+    fn from(plan: Plan) -> Self {
+        match plan {
+            Plan::Plain => Optimisation::Plain,
+            Plan::Nhwc => Optimisation::ConvNhwc,
+            Plan::Auto => Optimisation::Auto,
+        }
+    }
+}
+
+/// What to publish for a raw model output: a finite value is clamped to [-1, 1]; NaN/inf is
+/// `Invalid` with angle 0 (a consumer that ignores the status still steers straight).
+fn decide(raw: f32) -> (CommandStatus, f32) {
+    if raw.is_finite() {
+        (CommandStatus::Valid, raw.clamp(-1.0, 1.0))
+    } else {
+        (CommandStatus::Invalid, 0.0)
+    }
+}
+
+/// Counters for the periodic summary.
+struct Stats {
+    window_start: Instant,
+    processed: u64,
+    skipped: u64,
+    invalid: u64,
+    inference: LatencyWindow,
+    prepare: LatencyWindow,
+    capture_to_publish: LatencyWindow,
+    total_processed: u64,
+    total_skipped: u64,
+}
+
+impl Stats {
+    fn new() -> Self {
+        Self {
+            window_start: Instant::now(),
+            processed: 0,
+            skipped: 0,
+            invalid: 0,
+            inference: LatencyWindow::new(4096),
+            prepare: LatencyWindow::new(4096),
+            capture_to_publish: LatencyWindow::new(4096),
+            total_processed: 0,
+            total_skipped: 0,
+        }
+    }
+
+    fn log(&mut self) {
+        let secs = self.window_start.elapsed().as_secs_f64();
+        let inf = self.inference.take();
+        let prep = self.prepare.take();
+        let e2e = self.capture_to_publish.take();
+        tracing::info!(
+            fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
+            processed = self.processed,
+            skipped = self.skipped,
+            invalid = self.invalid,
+            inference_p50_us = inf.p50,
+            inference_p99_us = inf.p99,
+            prepare_p50_us = prep.p50,
+            capture_to_publish_p50_us = e2e.p50,
+            capture_to_publish_p99_us = e2e.p99,
+            total_processed = self.total_processed,
+            total_skipped = self.total_skipped,
+            "steering summary"
+        );
+        self.window_start = Instant::now();
+        self.processed = 0;
+        self.skipped = 0;
+        self.invalid = 0;
+    }
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    inference::process::init_tracing(args.log_json);
+    match run(args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("steer-proc: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> Result<()> {
+    let path = inference::process::resolve_model_path(&args.model, DEFAULT_MODEL);
+    let mut model = Model::load(&path, &Expect::steering(), args.plan.into())
+        .context("cannot use the steering model")?;
+    let mut prep = Preprocessor::new(&model.metadata().input);
+    let model_name = FixedText::<32>::new(model.name());
+
+    if let Some(runs) = args.bench {
+        let summary = inference::process::bench(&mut model, &mut prep, runs)
+            .context("benchmark run failed")?;
+        println!(
+            "{} ({}): {} runs after warm-up, p50 {} us, p99 {} us, mean {:.0} us, max {} us",
+            model.name(),
+            model.plan_kind(),
+            summary.count,
+            summary.p50,
+            summary.p99,
+            summary.mean,
+            summary.max
+        );
+        return Ok(());
+    }
+
+    let running = inference::process::shutdown_flag()?;
+    let node = schemas::create_node(&args.node_name).context("cannot start iceoryx2")?;
+    let frames = schemas::frames(&node)?.subscriber()?;
+    let steering = schemas::steering(&node)?.publisher()?;
+    tracing::info!(
+        model = %model.path().display(),
+        name = model.name(),
+        "steer-proc ready, waiting for frames on {}",
+        schemas::FRAMES
+    );
+
+    let mut stats = Stats::new();
+    let mut summary = (args.summary_secs > 0.0)
+        .then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut warned_frames = 0u64;
+
+    run_frame_loop(
+        &frames,
+        Duration::from_millis(args.tick_ms.max(1)),
+        &running,
+        |wake| -> Result<()> {
+            if let Wake::Frame { frame, skipped } = wake {
+                let command = process_frame(frame, skipped, &mut model, &mut prep, model_name, &mut stats, &mut warned_frames);
+                steering.send(command).context("cannot publish the steering command")?;
+                let publish_us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
+                stats
+                    .capture_to_publish
+                    .record(u32::try_from(publish_us).unwrap_or(u32::MAX));
+            }
+            if summary.as_mut().is_some_and(Every::due) {
+                stats.log();
+            }
+            Ok(())
+        },
+    )?;
+    stats.log();
+    tracing::info!("steer-proc stopped");
+    Ok(())
+}
+
+fn process_frame(
+    frame: &Frame,
+    skipped: u64,
+    model: &mut Model,
+    prep: &mut Preprocessor,
+    model_name: FixedText<32>,
+    stats: &mut Stats,
+    warned: &mut u64,
+) -> SteerCommand {
+    let mut command = SteerCommand {
+        version: SCHEMA_VERSION,
+        status: CommandStatus::Invalid,
+        frame_seq: frame.seq,
+        frame_capture_ns: frame.capture_ns,
+        publish_ns: 0,
+        angle: 0.0,
+        inference_us: 0,
+        frames_skipped: skipped,
+        model_name,
+    };
+    stats.processed += 1;
+    stats.total_processed += 1;
+    stats.skipped += skipped;
+    stats.total_skipped += skipped;
+
+    let started = Instant::now();
+    let prepared = model.fill_input(|input| prep.prepare_frame(frame, input));
+    stats.prepare.record(elapsed_us(started));
+    let outcome = match prepared {
+        Ok(Ok(())) => {
+            let started = Instant::now();
+            let run = model.run();
+            command.inference_us = elapsed_us(started);
+            stats.inference.record(command.inference_us);
+            run.map(|()| model.output(0)[0]).map_err(anyhow::Error::from)
+        }
+        Ok(Err(e)) => Err(anyhow::Error::from(e).context(format!("frame {}", frame.seq))),
+        Err(e) => Err(e.into()),
+    };
+    match outcome {
+        Ok(raw) => {
+            let (status, angle) = decide(raw);
+            command.status = status;
+            command.angle = angle;
+            if status == CommandStatus::Invalid {
+                stats.invalid += 1;
+                warn_sometimes(warned, &format!("model output {raw} for frame {} is not finite: published as invalid", frame.seq));
+            }
+        }
+        Err(e) => {
+            stats.invalid += 1;
+            warn_sometimes(warned, &format!("{e:#}: published as invalid"));
+        }
+    }
+    command.publish_ns = schemas::monotonic_ns();
+    command
+}
+
+/// Warns for the first few problems, then every 100th, so a stream of bad frames cannot flood
+/// the log.
+fn warn_sometimes(count: &mut u64, message: &str) {
+    *count += 1;
+    if *count <= 5 || *count % 100 == 0 {
+        tracing::warn!(occurrence = *count, "{message}");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn finite_outputs_are_clamped_and_valid() {
+        assert_eq!(decide(0.25), (CommandStatus::Valid, 0.25));
+        assert_eq!(decide(3.0), (CommandStatus::Valid, 1.0));
+        assert_eq!(decide(-1.5), (CommandStatus::Valid, -1.0));
+    }
+
+    #[test]
+    fn nan_and_inf_are_never_valid() {
+        for raw in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let (status, angle) = decide(raw);
+            assert_eq!(status, CommandStatus::Invalid);
+            assert_eq!(angle, 0.0);
+        }
+    }
+
+    #[test]
+    fn help_explains_every_flag() {
+        use clap::CommandFactory;
+        Args::command().debug_assert();
+        let help = Args::command().render_long_help().to_string();
+        for flag in ["--model", "--plan", "--node-name", "--summary-secs", "--tick-ms", "--bench"] {
+            assert!(help.contains(flag), "{flag} missing from --help");
+        }
+        assert!(help.contains(DEFAULT_MODEL));
+    }
+}

@@ -1,0 +1,304 @@
+//! The brake decision, in the paper's mode and in the geometric mode.
+//!
+//! * `paper`: the in-lane vehicle with the highest confidence is the nearest (bigger boxes get
+//!   higher confidence); when that confidence is at least `paper_threshold` it is "too close":
+//!   brake 1, else 0.
+//! * `geometric`: the nearest in-lane vehicle by estimated distance (see [`crate::geometry`]),
+//!   tracked over time for its time to collision (see [`crate::ttc`]). Two graded levels, the
+//!   brake is the larger:
+//!   - distance: 1 at or below `d_full = min_gap + v × headway_full`, 0 at or above
+//!     `d_start = 1.5 × min_gap + v × headway_start`, linear between (`v` = ego speed, so the
+//!     thresholds grow with speed like a time gap);
+//!   - TTC: 1 at or below `ttc_full`, 0 at or above `ttc_start`, linear between.
+
+use schemas::BrakeMode;
+
+use crate::detect::Detection;
+use crate::geometry::{estimate_distance, Camera, EstimateConfig};
+use crate::lane::LaneRegion;
+use crate::ttc::{TrackState, Tracker};
+
+/// Thresholds of both modes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DecisionConfig {
+    pub mode: BrakeMode,
+    pub paper_threshold: f32,
+    pub min_gap_m: f32,
+    pub headway_full_s: f32,
+    pub headway_start_s: f32,
+    pub ttc_full_s: f32,
+    pub ttc_start_s: f32,
+    pub estimate: EstimateConfig,
+}
+
+impl Default for DecisionConfig {
+    fn default() -> Self {
+        Self {
+            mode: BrakeMode::Geometric,
+            paper_threshold: 0.8,
+            min_gap_m: 3.0,
+            headway_full_s: 0.5,
+            headway_start_s: 1.5,
+            ttc_full_s: 1.5,
+            ttc_start_s: 3.0,
+            estimate: EstimateConfig::default(),
+        }
+    }
+}
+
+/// What one frame decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Decision {
+    /// 0..1.
+    pub brake: f32,
+    /// Nearest in-lane vehicle, NaN when none (or no distance could be estimated).
+    pub distance_m: f32,
+    /// +inf when not closing or none.
+    pub ttc_s: f32,
+    /// Confidence of the vehicle that decided, 0 when none.
+    pub confidence: f32,
+    pub detections: u32,
+    pub in_lane: u32,
+}
+
+/// 1 at or below `full`, 0 at or above `start`, linear between.
+pub fn ramp(value: f32, full: f32, start: f32) -> f32 {
+    if value.is_nan() {
+        return 0.0;
+    }
+    if value <= full {
+        return 1.0;
+    }
+    if value >= start || start <= full {
+        return 0.0;
+    }
+    (start - value) / (start - full)
+}
+
+/// Distance thresholds `(d_full, d_start)` at ego speed `speed_mps`.
+pub fn distance_thresholds(config: &DecisionConfig, speed_mps: f32) -> (f32, f32) {
+    let v = speed_mps.max(0.0);
+    (
+        config.min_gap_m + v * config.headway_full_s,
+        1.5 * config.min_gap_m + v * config.headway_start_s,
+    )
+}
+
+/// Decides per frame, keeping the TTC track between frames.
+#[derive(Debug, Clone)]
+pub struct Decider {
+    pub config: DecisionConfig,
+    pub lane: LaneRegion,
+    tracker: Tracker,
+}
+
+impl Decider {
+    pub fn new(config: DecisionConfig, lane: LaneRegion, tracker: Tracker) -> Self {
+        Self {
+            config,
+            lane,
+            tracker,
+        }
+    }
+
+    /// `vehicles` are the vehicle detections after NMS; `camera` of this frame; `time_s` the
+    /// frame's world time; `speed_mps` the ego speed.
+    pub fn decide(
+        &mut self,
+        vehicles: &[Detection],
+        camera: &Camera,
+        time_s: f64,
+        speed_mps: f32,
+    ) -> Decision {
+        let mut in_lane = 0u32;
+        let mut most_confident: Option<&Detection> = None;
+        let mut nearest: Option<(f32, &Detection)> = None;
+        let mut lowest: Option<&Detection> = None;
+        for det in vehicles.iter().filter(|d| self.lane.contains_box(&d.bbox)) {
+            in_lane += 1;
+            if most_confident.is_none_or(|m| det.score > m.score) {
+                most_confident = Some(det);
+            }
+            if lowest.is_none_or(|l| det.bbox.y2 > l.bbox.y2) {
+                lowest = Some(det);
+            }
+            if let Some(e) = estimate_distance(camera, &det.bbox, &self.config.estimate) {
+                if nearest.is_none_or(|(d, _)| e.distance_m < d) {
+                    nearest = Some((e.distance_m, det));
+                }
+            }
+        }
+        let track = if camera.is_usable() {
+            self.tracker.update(time_s, nearest.map(|(d, _)| d))
+        } else {
+            TrackState::NONE
+        };
+        let mut decision = Decision {
+            brake: 0.0,
+            distance_m: track.distance_m,
+            ttc_s: track.ttc_s,
+            confidence: 0.0,
+            detections: vehicles.len() as u32,
+            in_lane,
+        };
+        match self.config.mode {
+            BrakeMode::Paper => {
+                if let Some(best) = most_confident {
+                    decision.confidence = best.score;
+                    if best.score >= self.config.paper_threshold {
+                        decision.brake = 1.0;
+                    }
+                }
+            }
+            BrakeMode::Geometric => {
+                // Without any distance (no usable camera), the lowest box in the image is the
+                // nearest; it cannot be graded, so only the paper rule's confidence is reported.
+                decision.confidence = nearest
+                    .map(|(_, d)| d.score)
+                    .or(lowest.map(|d| d.score))
+                    .unwrap_or(0.0);
+                let (d_full, d_start) = distance_thresholds(&self.config, speed_mps);
+                let by_distance = ramp(track.distance_m, d_full, d_start);
+                let by_ttc = ramp(track.ttc_s, self.config.ttc_full_s, self.config.ttc_start_s);
+                decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
+            }
+        }
+        decision
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::detect::BoxF;
+    use crate::ttc::TrackConfig;
+
+    fn camera() -> Camera {
+        Camera::from_hfov(640.0, 480.0, 70.0, 1.2, 0.0)
+    }
+
+    /// A car box whose bottom is at `forward` metres straight ahead, 1.8 m wide.
+    fn car_at(cam: &Camera, forward: f32, score: f32) -> Detection {
+        let (u1, v) = cam.project_ground(forward, -0.9).unwrap();
+        let (u2, _) = cam.project_ground(forward, 0.9).unwrap();
+        Detection {
+            class: 1,
+            score,
+            bbox: BoxF {
+                x1: u1 / cam.width_px,
+                y1: (v - 50.0) / cam.height_px,
+                x2: u2 / cam.width_px,
+                y2: v / cam.height_px,
+            },
+        }
+    }
+
+    fn decider(mode: BrakeMode) -> Decider {
+        let config = DecisionConfig { mode, ..DecisionConfig::default() };
+        Decider::new(config, LaneRegion::default(), Tracker::new(TrackConfig::default()))
+    }
+
+    #[test]
+    fn ramp_is_graded() {
+        assert_eq!(ramp(1.0, 2.0, 4.0), 1.0);
+        assert_eq!(ramp(3.0, 2.0, 4.0), 0.5);
+        assert_eq!(ramp(5.0, 2.0, 4.0), 0.0);
+        assert_eq!(ramp(f32::NAN, 2.0, 4.0), 0.0);
+        assert_eq!(ramp(f32::INFINITY, 2.0, 4.0), 0.0);
+    }
+
+    #[test]
+    fn thresholds_grow_with_speed() {
+        let c = DecisionConfig::default();
+        assert_eq!(distance_thresholds(&c, 0.0), (3.0, 4.5));
+        assert_eq!(distance_thresholds(&c, 20.0), (13.0, 34.5));
+        assert_eq!(distance_thresholds(&c, f32::NAN.max(0.0)), (3.0, 4.5));
+    }
+
+    #[test]
+    fn paper_mode_brakes_on_a_confident_in_lane_vehicle_only() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Paper);
+        let confident = car_at(&cam, 10.0, 0.9);
+        let decision = d.decide(&[confident], &cam, 0.0, 15.0);
+        assert_eq!(decision.brake, 1.0);
+        assert_eq!(decision.confidence, 0.9);
+        assert_eq!(decision.in_lane, 1);
+
+        let unsure = car_at(&cam, 10.0, 0.6);
+        assert_eq!(d.decide(&[unsure], &cam, 0.1, 15.0).brake, 0.0);
+
+        // A confident car in the next lane does not count.
+        let mut beside = car_at(&cam, 10.0, 0.95);
+        beside.bbox.x1 -= 0.45;
+        beside.bbox.x2 -= 0.45;
+        let decision = d.decide(&[beside], &cam, 0.2, 15.0);
+        assert_eq!((decision.brake, decision.in_lane, decision.detections), (0.0, 0, 1));
+    }
+
+    #[test]
+    fn geometric_mode_grades_by_distance_at_speed() {
+        let cam = camera();
+        // At 10 m/s: full at 8 m, none beyond 19.5 m.
+        let mut d = decider(BrakeMode::Geometric);
+        let far = d.decide(&[car_at(&cam, 40.0, 0.9)], &cam, 0.0, 10.0);
+        assert_eq!(far.brake, 0.0);
+        assert!((far.distance_m - 40.0).abs() < 1.0, "{far:?}");
+        assert!(far.ttc_s.is_infinite());
+
+        let mut d = decider(BrakeMode::Geometric);
+        let near = d.decide(&[car_at(&cam, 6.0, 0.7)], &cam, 0.0, 10.0);
+        assert_eq!(near.brake, 1.0);
+        assert!((near.distance_m - 6.0).abs() < 0.3);
+        assert_eq!(near.confidence, 0.7);
+
+        let mut d = decider(BrakeMode::Geometric);
+        let mid = d.decide(&[car_at(&cam, 13.75, 0.7)], &cam, 0.0, 10.0);
+        assert!(mid.brake > 0.3 && mid.brake < 0.7, "{mid:?}");
+
+        // Stopped: the same 13.75 m needs no braking.
+        let mut d = decider(BrakeMode::Geometric);
+        assert_eq!(d.decide(&[car_at(&cam, 13.75, 0.7)], &cam, 0.0, 0.0).brake, 0.0);
+    }
+
+    #[test]
+    fn geometric_mode_brakes_on_a_closing_vehicle_before_it_is_near() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Geometric);
+        // 30 m ahead, closing at 15 m/s (a stopped car while driving 15 m/s would be beyond the
+        // distance threshold of 1.5 × 3 + 15 × 1.5 = 27 m only after a few frames).
+        let mut last = None;
+        for i in 0..10 {
+            let t = i as f64 / 30.0;
+            let forward = 30.0 - 15.0 * t as f32;
+            last = Some(d.decide(&[car_at(&cam, forward, 0.8)], &cam, t, 0.0));
+        }
+        let last = last.unwrap();
+        assert!(last.ttc_s > 1.5 && last.ttc_s < 2.2, "{last:?}");
+        assert!(last.brake > 0.5, "{last:?}");
+    }
+
+    #[test]
+    fn no_vehicle_means_no_brake_nan_distance_infinite_ttc() {
+        let cam = camera();
+        for mode in [BrakeMode::Paper, BrakeMode::Geometric] {
+            let mut d = decider(mode);
+            let decision = d.decide(&[], &cam, 0.0, 10.0);
+            assert_eq!(decision.brake, 0.0);
+            assert!(decision.distance_m.is_nan());
+            assert!(decision.ttc_s.is_infinite());
+            assert_eq!((decision.detections, decision.in_lane), (0, 0));
+        }
+    }
+
+    #[test]
+    fn the_nearest_of_several_decides() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Geometric);
+        let decision = d.decide(&[car_at(&cam, 30.0, 0.95), car_at(&cam, 7.0, 0.6)], &cam, 0.0, 10.0);
+        assert_eq!(decision.in_lane, 2);
+        assert!((decision.distance_m - 7.0).abs() < 0.3);
+        assert_eq!(decision.confidence, 0.6);
+        assert_eq!(decision.brake, 1.0);
+    }
+}

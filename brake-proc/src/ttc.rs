@@ -1,0 +1,213 @@
+//! Time to collision with the nearest in-lane vehicle, from its distance over time.
+//!
+//! One track: the nearest in-lane vehicle. A new measurement continues the track when it comes
+//! within `max_gap_s` of the last one and lies within the gate around the predicted distance
+//! (`max(gate_m, gate_fraction × predicted)`); otherwise the track restarts (a different vehicle
+//! became the nearest). The distance and closing speed are a least-squares line over the last
+//! `window_s` of the track (smoothing the per-frame noise of a monocular estimate); TTC is the
+//! smoothed distance over the closing speed, +inf when the vehicle is not closing faster than
+//! `min_closing_mps` or the track is too short to tell.
+
+/// Settings of the tracker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackConfig {
+    pub window_s: f32,
+    pub max_gap_s: f32,
+    pub gate_m: f32,
+    pub gate_fraction: f32,
+    pub min_closing_mps: f32,
+    /// At least this many samples spanning `min_span_s` before a TTC is reported.
+    pub min_samples: usize,
+    pub min_span_s: f32,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        Self {
+            window_s: 0.6,
+            max_gap_s: 0.5,
+            gate_m: 2.0,
+            gate_fraction: 0.25,
+            min_closing_mps: 0.2,
+            min_samples: 3,
+            min_span_s: 0.1,
+        }
+    }
+}
+
+/// The tracker's view after one update.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackState {
+    /// Smoothed distance (m), NaN when no vehicle this frame.
+    pub distance_m: f32,
+    /// Closing speed (m/s, positive = getting nearer), 0 when unknown.
+    pub closing_mps: f32,
+    /// Seconds to collision, +inf when not closing or unknown.
+    pub ttc_s: f32,
+}
+
+impl TrackState {
+    pub const NONE: Self = Self {
+        distance_m: f32::NAN,
+        closing_mps: 0.0,
+        ttc_s: f32::INFINITY,
+    };
+}
+
+/// Distance history of the nearest in-lane vehicle.
+#[derive(Debug, Clone)]
+pub struct Tracker {
+    config: TrackConfig,
+    /// (time s, distance m), oldest first; bounded.
+    samples: Vec<(f64, f32)>,
+    last_time: Option<f64>,
+}
+
+const MAX_SAMPLES: usize = 64;
+
+impl Tracker {
+    pub fn new(config: TrackConfig) -> Self {
+        Self {
+            config,
+            samples: Vec::with_capacity(MAX_SAMPLES),
+            last_time: None,
+        }
+    }
+
+    /// Least-squares line over the samples: (distance now at `t`, slope m/s).
+    fn fit(&self, t: f64) -> Option<(f32, f32)> {
+        let n = self.samples.len();
+        if n < 2 {
+            return None;
+        }
+        let mean_t = self.samples.iter().map(|s| s.0).sum::<f64>() / n as f64;
+        let mean_d = self.samples.iter().map(|s| f64::from(s.1)).sum::<f64>() / n as f64;
+        let (mut stt, mut std) = (0.0, 0.0);
+        for &(ti, di) in &self.samples {
+            stt += (ti - mean_t) * (ti - mean_t);
+            std += (ti - mean_t) * (f64::from(di) - mean_d);
+        }
+        if stt <= 0.0 {
+            return None;
+        }
+        let slope = std / stt;
+        Some(((mean_d + slope * (t - mean_t)) as f32, slope as f32))
+    }
+
+    /// Feeds one frame: `time_s` (world time) and the nearest in-lane distance, if any.
+    pub fn update(&mut self, time_s: f64, distance_m: Option<f32>) -> TrackState {
+        if let Some(last) = self.last_time {
+            if time_s < last || time_s - last > f64::from(self.config.max_gap_s) {
+                self.samples.clear();
+            }
+        }
+        let Some(d) = distance_m.filter(|d| d.is_finite() && *d > 0.0) else {
+            // Keep the track through a short miss; the gap check above ends it later.
+            return TrackState::NONE;
+        };
+        let predicted = self
+            .fit(time_s)
+            .map(|(p, _)| p)
+            .or_else(|| self.samples.last().map(|s| s.1));
+        if let Some(p) = predicted {
+            let gate = self.config.gate_m.max(self.config.gate_fraction * p);
+            if (d - p).abs() > gate {
+                self.samples.clear();
+            }
+        }
+        if self.samples.len() == MAX_SAMPLES {
+            self.samples.remove(0);
+        }
+        self.samples.push((time_s, d));
+        self.last_time = Some(time_s);
+        let window = f64::from(self.config.window_s);
+        self.samples.retain(|s| time_s - s.0 <= window);
+
+        let span = self.samples.first().map_or(0.0, |s| time_s - s.0);
+        let enough =
+            self.samples.len() >= self.config.min_samples && span >= f64::from(self.config.min_span_s);
+        match self.fit(time_s).filter(|_| enough) {
+            Some((smoothed, slope)) => {
+                let distance = smoothed.max(0.0);
+                let closing = -slope;
+                let ttc = if closing > self.config.min_closing_mps {
+                    distance / closing
+                } else {
+                    f32::INFINITY
+                };
+                TrackState {
+                    distance_m: distance,
+                    closing_mps: closing,
+                    ttc_s: ttc,
+                }
+            }
+            None => TrackState {
+                distance_m: d,
+                closing_mps: 0.0,
+                ttc_s: f32::INFINITY,
+            },
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn constant_closing_speed_gives_the_true_ttc() {
+        let mut t = Tracker::new(TrackConfig::default());
+        // 30 fps, starting at 20 m, closing at 5 m/s.
+        let mut state = TrackState::NONE;
+        for i in 0..30 {
+            let time = i as f64 / 30.0;
+            state = t.update(time, Some(20.0 - 5.0 * time as f32));
+        }
+        let now = 29.0 / 30.0;
+        let distance = 20.0 - 5.0 * now as f32;
+        assert!((state.distance_m - distance).abs() < 1e-3);
+        assert!((state.closing_mps - 5.0).abs() < 1e-3);
+        assert!((state.ttc_s - distance / 5.0).abs() < 1e-2);
+    }
+
+    #[test]
+    fn steady_or_receding_is_infinite() {
+        let mut t = Tracker::new(TrackConfig::default());
+        let mut state = TrackState::NONE;
+        for i in 0..20 {
+            state = t.update(i as f64 * 0.033, Some(15.0 + 0.01 * i as f32));
+        }
+        assert!(state.ttc_s.is_infinite());
+        assert!(state.distance_m > 15.0);
+    }
+
+    #[test]
+    fn noise_is_smoothed() {
+        let mut t = Tracker::new(TrackConfig::default());
+        let mut state = TrackState::NONE;
+        for i in 0..30 {
+            let noise = if i % 2 == 0 { 0.3 } else { -0.3 };
+            state = t.update(i as f64 / 30.0, Some(10.0 + noise));
+        }
+        assert!(state.ttc_s > 10.0, "{state:?}");
+        assert!((state.distance_m - 10.0).abs() < 0.1);
+    }
+
+    #[test]
+    fn a_jump_or_a_gap_restarts_the_track() {
+        let mut t = Tracker::new(TrackConfig::default());
+        for i in 0..10 {
+            t.update(i as f64 * 0.033, Some(30.0 - 0.3 * i as f32));
+        }
+        // A different, much nearer vehicle cuts in: no TTC until it has its own history.
+        let state = t.update(10.0 * 0.033, Some(8.0));
+        assert!(state.ttc_s.is_infinite());
+        assert_eq!(state.distance_m, 8.0);
+        // A long gap also restarts.
+        let state = t.update(5.0, Some(7.0));
+        assert!(state.ttc_s.is_infinite());
+        // No vehicle: NaN distance, infinite TTC.
+        let state = t.update(5.1, None);
+        assert!(state.distance_m.is_nan() && state.ttc_s.is_infinite());
+    }
+}

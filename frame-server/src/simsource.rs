@@ -1,0 +1,299 @@
+//! The `sim` source: dualdrive's own world as the camera, with the actuator's key state fed
+//! back into it (the closed loop).
+//!
+//! Clocks:
+//! - `lockstep`: render frame N, publish it, wait for the actuator's [`schemas::KeyState`] with
+//!   `frame_seq >= N` (timeout counted), apply its duty cycles for one tick, step. Deterministic
+//!   for a seed and as fast as the models. Until the actuator first reports `normal` (models
+//!   still loading) the world does not move: the same scene is re-rendered (warm-up).
+//! - `realtime`: the server ticks at `--fps`; each tick applies the newest key state (released
+//!   when it is older than the key deadline, e.g. a dead actuator), steps, renders.
+
+use std::time::Duration;
+
+use schemas::{ActuatorMode, CameraIntrinsics, KeyState, PixelFormat, SourceKind};
+use serde_json::json;
+
+use crate::source::{FrameInfo, FrameSpec, Source, SourceError};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Clock {
+    /// One world tick per frame, once the actuator has answered it.
+    Lockstep,
+    /// Wall-clock ticks at --fps; latency counts, as in the paper.
+    Realtime,
+}
+
+#[derive(Debug, Clone)]
+pub struct SimOptions {
+    pub scene: String,
+    pub seed: u64,
+    pub clock: Clock,
+    pub fps: f64,
+    pub traffic: f32,
+    pub scenario: String,
+    pub speed_limit_mps: Option<f32>,
+    pub hfov_deg: Option<f32>,
+    pub camera_height_m: Option<f32>,
+    pub pitch_deg: Option<f32>,
+    pub lockstep_timeout: Duration,
+    pub warmup: Duration,
+    /// In realtime, a key state older than this is treated as "no key down".
+    pub key_deadline: Duration,
+}
+
+pub struct SimSource {
+    world: sim::World,
+    spec: FrameSpec,
+    opts: SimOptions,
+    keys_in: schemas::Inbox<KeyState>,
+    latest: Option<KeyState>,
+    latest_rx_ns: u64,
+    warmed_up: bool,
+    warmup_started_ns: Option<u64>,
+    pub lockstep_timeouts: u64,
+    pub warmup_frames: u64,
+    pub ticks: u64,
+    stale_keys: u64,
+    sum_abs_offset: f64,
+    max_abs_offset: f32,
+    last_seq: u64,
+}
+
+fn sim_err(e: impl std::fmt::Display) -> SourceError {
+    SourceError::Sim(e.to_string())
+}
+
+impl SimSource {
+    pub fn new(
+        node: &schemas::IpcNode,
+        spec: FrameSpec,
+        opts: SimOptions,
+    ) -> Result<Self, SourceError> {
+        let condition: sim::Condition = opts.scene.parse().map_err(sim_err)?;
+        let scenario: sim::Scenario = opts.scenario.parse().map_err(sim_err)?;
+        let mut cfg = sim::WorldConfig::new(opts.seed, condition);
+        cfg.camera.width = spec.width;
+        cfg.camera.height = spec.height;
+        cfg.camera.layout = match spec.format {
+            PixelFormat::Gray8 => sim::PixelLayout::Gray8,
+            PixelFormat::Rgb8 => sim::PixelLayout::Rgb8,
+        };
+        if let Some(v) = opts.hfov_deg {
+            cfg.camera.hfov_deg = v;
+        }
+        if let Some(v) = opts.camera_height_m {
+            cfg.camera.height_m = v;
+        }
+        if let Some(v) = opts.pitch_deg {
+            cfg.camera.pitch_deg = v;
+        }
+        cfg.traffic = opts.traffic;
+        cfg.scenario = scenario;
+        if let Some(v) = opts.speed_limit_mps {
+            cfg.speed_limit_mps = v;
+        }
+        let world = sim::World::new(cfg).map_err(sim_err)?;
+        let keys_in = schemas::key_state(node)
+            .and_then(|t| t.subscriber())
+            .map_err(|e| SourceError::Ipc(e.to_string()))?;
+        Ok(Self {
+            world,
+            spec,
+            warmed_up: opts.clock == Clock::Realtime || opts.warmup.is_zero(),
+            opts,
+            keys_in,
+            latest: None,
+            latest_rx_ns: 0,
+            warmup_started_ns: None,
+            lockstep_timeouts: 0,
+            warmup_frames: 0,
+            ticks: 0,
+            stale_keys: 0,
+            sum_abs_offset: 0.0,
+            max_abs_offset: 0.0,
+            last_seq: 0,
+        })
+    }
+
+    fn dt(&self) -> f64 {
+        1.0 / self.opts.fps.max(1e-3)
+    }
+
+    /// Takes every pending key state; keeps the newest.
+    fn drain_keys(&mut self) -> Result<(), SourceError> {
+        self.keys_in.clear_wakeups();
+        while let Some(sample) = self
+            .keys_in
+            .receive()
+            .map_err(|e| SourceError::Ipc(e.to_string()))?
+        {
+            if sample.version == schemas::SCHEMA_VERSION {
+                self.latest = Some(*sample);
+                self.latest_rx_ns = schemas::monotonic_ns();
+            }
+        }
+        Ok(())
+    }
+
+    fn input_of(state: Option<&KeyState>) -> sim::DriverInput {
+        match state {
+            Some(k) => sim::DriverInput::Keys {
+                duty: k.duty.map(|d| if d.is_finite() { d.clamp(0.0, 1.0) } else { 0.0 }),
+            },
+            None => sim::DriverInput::NONE,
+        }
+    }
+
+    fn step(&mut self, input: sim::DriverInput) {
+        self.world.step(&input, self.dt());
+        self.ticks += 1;
+        let gt = self.world.ground_truth();
+        let off = gt.lateral_offset_m.abs();
+        if off.is_finite() {
+            self.sum_abs_offset += off as f64;
+            self.max_abs_offset = self.max_abs_offset.max(off);
+        }
+    }
+
+    /// Lockstep: waits for the actuator's answer to frame `seq`.
+    fn wait_answer(&mut self, seq: u64) -> Result<Option<KeyState>, SourceError> {
+        let deadline = schemas::monotonic_ns() + self.opts.lockstep_timeout.as_nanos() as u64;
+        let result = loop {
+            self.drain_keys()?;
+            if let Some(k) = self.latest.filter(|k| k.frame_seq >= seq) {
+                break Some(k);
+            }
+            let now = schemas::monotonic_ns();
+            if now >= deadline || crate::stop_requested() {
+                break None;
+            }
+            let wait = Duration::from_nanos((deadline - now).min(50_000_000));
+            // Sleeps until the actuator's notifier fires (or the timeout); a notification that
+            // came between the drain above and this wait is still pending, so none is lost.
+            self.keys_in
+                .listener()
+                .timed_wait(|_| {}, wait)
+                .map_err(|e| SourceError::Ipc(format!("key state listener: {e:?}")))?;
+        };
+        Ok(result)
+    }
+
+    pub fn stats(&self) -> sim::DriveStats {
+        self.world.stats()
+    }
+}
+
+impl Source for SimSource {
+    fn kind(&self) -> SourceKind {
+        SourceKind::Sim
+    }
+    fn spec(&self) -> FrameSpec {
+        self.spec
+    }
+    fn wall_clock_paced(&self) -> bool {
+        self.opts.clock == Clock::Realtime
+    }
+
+    fn prepare(&mut self, seq: u64) -> Result<Option<FrameInfo>, SourceError> {
+        self.last_seq = seq;
+        if self.opts.clock == Clock::Realtime && seq > 0 {
+            self.drain_keys()?;
+            let now = schemas::monotonic_ns();
+            let fresh = now.saturating_sub(self.latest_rx_ns) <= self.opts.key_deadline.as_nanos() as u64;
+            let state = if fresh { self.latest } else { None };
+            if !fresh && self.latest.is_some() {
+                self.stale_keys += 1;
+            }
+            self.step(Self::input_of(state.as_ref()));
+        }
+        let gt = self.world.ground_truth();
+        let i = self.world.intrinsics();
+        Ok(Some(FrameInfo {
+            world_ns: Some((self.world.time_s() * 1e9) as u64),
+            ego_speed_mps: gt.speed_mps,
+            camera: CameraIntrinsics {
+                known: 1,
+                fx: i.fx,
+                fy: i.fy,
+                cx: i.cx,
+                cy: i.cy,
+                height_m: i.height_m,
+                pitch_rad: i.pitch_rad,
+            },
+        }))
+    }
+
+    fn fill(&mut self, pixels: &mut [u8]) {
+        if let Err(e) = self.world.try_render(pixels) {
+            // The frame spec was validated against the world's camera, so this is a bug.
+            tracing::error!("simulator render failed: {e}");
+            pixels.fill(0);
+        }
+    }
+
+    fn published(&mut self, seq: u64) -> Result<(), SourceError> {
+        if self.opts.clock != Clock::Lockstep {
+            return Ok(());
+        }
+        let answer = self.wait_answer(seq)?;
+        if answer.is_none() {
+            self.lockstep_timeouts += 1;
+            if self.lockstep_timeouts == 1 || self.lockstep_timeouts.is_power_of_two() {
+                tracing::warn!(
+                    seq,
+                    timeouts = self.lockstep_timeouts,
+                    "no key state for frame {seq} within {:?} (is the actuator running with --output sim?); stepping with no key down",
+                    self.opts.lockstep_timeout
+                );
+            }
+        }
+        if !self.warmed_up {
+            let now = schemas::monotonic_ns();
+            let started = *self.warmup_started_ns.get_or_insert(now);
+            let normal = answer.is_some_and(|k| k.mode == ActuatorMode::Normal);
+            if normal || now.saturating_sub(started) >= self.opts.warmup.as_nanos() as u64 {
+                self.warmed_up = true;
+                if normal {
+                    tracing::info!(frames = self.warmup_frames, "actuator normal: the world starts moving");
+                } else {
+                    tracing::warn!("warm-up timed out ({:?}) without the actuator reaching normal; the world starts anyway", self.opts.warmup);
+                }
+            } else {
+                // Models still loading: do not move the world, render the same scene again.
+                self.warmup_frames += 1;
+                return Ok(());
+            }
+        }
+        self.step(Self::input_of(answer.as_ref()));
+        Ok(())
+    }
+
+    fn summary(&self) -> serde_json::Value {
+        let s = self.world.stats();
+        json!({
+            "scene": self.opts.scene,
+            "seed": self.opts.seed,
+            "clock": format!("{:?}", self.opts.clock).to_lowercase(),
+            "world_seconds": s.elapsed_s,
+            "ticks": self.ticks,
+            "distance_m": s.distance_m,
+            "interventions": s.interventions,
+            "collisions": s.collisions,
+            "autonomy_pct": s.autonomy_pct,
+            "mean_abs_lateral_offset_m": if self.ticks > 0 { self.sum_abs_offset / self.ticks as f64 } else { 0.0 },
+            "max_abs_lateral_offset_m": self.max_abs_offset,
+            "lockstep_timeouts": self.lockstep_timeouts,
+            "warmup_frames": self.warmup_frames,
+            "stale_key_ticks": self.stale_keys,
+        })
+    }
+
+    fn progress(&self) -> Option<String> {
+        let s = self.world.stats();
+        Some(format!(
+            "world {:.1} s, {:.0} m, {} interventions, {} collisions, autonomy {:.1}%, lockstep timeouts {}",
+            s.elapsed_s, s.distance_m, s.interventions, s.collisions, s.autonomy_pct, self.lockstep_timeouts
+        ))
+    }
+}

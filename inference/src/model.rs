@@ -1,0 +1,760 @@
+//! Loading an ONNX model with tract, checking it against what the caller expects, and running it
+//! with a reused state.
+//!
+//! Loading is two steps so a caller can derive its expectations from the metadata (brake-proc
+//! computes the anchor count from `dualdrive.anchors`): [`ModelFile::read`] decodes the protobuf
+//! and parses the metadata; [`ModelFile::into_model`] checks the shapes, pins the input to batch 1,
+//! optimises the plan once and returns a [`Model`] ready to run.
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use tract_onnx::pb;
+use tract_onnx::prelude::*;
+
+use crate::metadata::{MetadataError, ModelMetadata, Task};
+
+/// Why a model file cannot be used; always names the file.
+#[derive(Debug, thiserror::Error)]
+#[error("model {}: {kind}", path.display())]
+pub struct LoadError {
+    pub path: PathBuf,
+    pub kind: LoadErrorKind,
+}
+
+/// What is wrong with the model file.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadErrorKind {
+    #[error("file not found")]
+    NotFound,
+    #[error("cannot read the file: {0}")]
+    Read(std::io::Error),
+    #[error("file is empty (0 bytes), expected an ONNX protobuf")]
+    Empty,
+    #[error("not a valid ONNX protobuf (truncated or corrupt file?): {0}")]
+    Decode(String),
+    #[error("the protobuf holds no ONNX graph (not an ONNX model, or corrupt bytes)")]
+    NoGraph,
+    #[error("{0}")]
+    Metadata(#[from] MetadataError),
+    #[error("model has {found} inputs, expected exactly 1")]
+    InputCount { found: usize },
+    #[error("input {name:?} has element type {found}, expected float32")]
+    InputType { name: String, found: String },
+    #[error("input {name:?} has shape {found}, but metadata dualdrive.input_shape declares {expected}")]
+    InputShape {
+        name: String,
+        expected: String,
+        found: String,
+    },
+    #[error("tract cannot build the graph (corrupt or unsupported model): {0}")]
+    Graph(String),
+    #[error("tract cannot type the graph with input {input}: {detail}")]
+    Typing { input: String, detail: String },
+    #[error("model has {found_count} output(s) {found}, expected {expected_count}: {expected}")]
+    OutputCount {
+        expected_count: usize,
+        expected: String,
+        found_count: usize,
+        found: String,
+    },
+    #[error("model has no output named {name:?} (outputs: {found})")]
+    MissingOutput { name: String, found: String },
+    #[error("output {name:?} has shape {found}, expected {expected}")]
+    OutputShape {
+        name: String,
+        expected: String,
+        found: String,
+    },
+    #[error("metadata dualdrive.task is {found:?}, expected {expected:?}")]
+    Task { expected: Task, found: Task },
+    #[error("cannot optimise the plan: {0}")]
+    Optimise(String),
+}
+
+/// Why a run failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("model {model}: tract run failed: {detail}")]
+    Tract { model: String, detail: String },
+    #[error("model {model}: output {index} is not a plain f32 tensor of {expected} values: {detail}")]
+    Output {
+        model: String,
+        index: usize,
+        expected: usize,
+        detail: String,
+    },
+}
+
+/// One output the caller needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ExpectedOutput {
+    /// Matched by name when given, else by position.
+    pub name: Option<String>,
+    pub shape: Vec<usize>,
+}
+
+/// What the caller needs the model to be.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Expect {
+    pub task: Task,
+    /// In the order [`Model::output`] indexes them.
+    pub outputs: Vec<ExpectedOutput>,
+}
+
+impl Expect {
+    /// A steering model: one `[1, 1]` output.
+    pub fn steering() -> Self {
+        Self {
+            task: Task::Steering,
+            outputs: vec![ExpectedOutput {
+                name: None,
+                shape: vec![1, 1],
+            }],
+        }
+    }
+}
+
+/// How the plan is optimised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Optimisation {
+    /// tract's default `into_optimized`.
+    Plain,
+    /// The `conv_nhwc` transform on the decluttered model, then `into_optimized`; checked against
+    /// the plain plan on a test input, falling back to plain when they disagree.
+    ConvNhwc,
+    /// Build both, check they agree, keep the faster one (measured at start).
+    Auto,
+}
+
+/// A decoded model file with its metadata, not yet checked against shapes.
+pub struct ModelFile {
+    path: PathBuf,
+    proto: pb::ModelProto,
+    metadata: ModelMetadata,
+}
+
+fn shape_text(dims: &[impl std::fmt::Display]) -> String {
+    let items: Vec<String> = dims.iter().map(|d| d.to_string()).collect();
+    format!("[{}]", items.join(","))
+}
+
+/// The dimensions of a value's declared tensor type: a number, a symbol name, or "?".
+fn proto_dims(info: &pb::ValueInfoProto) -> Option<(i32, Vec<String>)> {
+    use pb::tensor_shape_proto::dimension::Value;
+    let pb::type_proto::Value::TensorType(tensor) = info.r#type.as_ref()?.value.as_ref()?;
+    let dims = tensor
+        .shape
+        .as_ref()?
+        .dim
+        .iter()
+        .map(|d| match &d.value {
+            Some(Value::DimValue(v)) => v.to_string(),
+            Some(Value::DimParam(p)) if !p.is_empty() => p.clone(),
+            _ => "?".to_string(),
+        })
+        .collect();
+    Some((tensor.elem_type, dims))
+}
+
+impl ModelFile {
+    /// Reads and decodes the file and parses its metadata.
+    pub fn read(path: impl AsRef<Path>) -> Result<Self, LoadError> {
+        let path = path.as_ref().to_path_buf();
+        let fail = |kind| LoadError {
+            path: path.clone(),
+            kind,
+        };
+        let bytes = std::fs::read(&path).map_err(|e| {
+            fail(match e.kind() {
+                std::io::ErrorKind::NotFound => LoadErrorKind::NotFound,
+                _ => LoadErrorKind::Read(e),
+            })
+        })?;
+        if bytes.is_empty() {
+            return Err(fail(LoadErrorKind::Empty));
+        }
+        let proto = onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .map_err(|e| fail(LoadErrorKind::Decode(format!("{e:#}"))))?;
+        let graph = proto.graph.as_ref().ok_or_else(|| fail(LoadErrorKind::NoGraph))?;
+        if graph.node.is_empty() || graph.output.is_empty() {
+            return Err(fail(LoadErrorKind::NoGraph));
+        }
+        let raw: BTreeMap<String, String> = proto
+            .metadata_props
+            .iter()
+            .map(|e| (e.key.clone(), e.value.clone()))
+            .collect();
+        let metadata = ModelMetadata::parse(raw).map_err(|e| fail(e.into()))?;
+        Ok(Self {
+            path,
+            proto,
+            metadata,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn metadata(&self) -> &ModelMetadata {
+        &self.metadata
+    }
+
+    fn fail(&self, kind: LoadErrorKind) -> LoadError {
+        LoadError {
+            path: self.path.clone(),
+            kind,
+        }
+    }
+
+    /// Checks the input against the metadata: one float input whose declared shape matches
+    /// `dualdrive.input_shape` (symbolic dimensions, e.g. a dynamic batch, are allowed: the
+    /// input is pinned to the metadata's shape).
+    fn check_input(&self) -> Result<(), LoadError> {
+        let Some(graph) = self.proto.graph.as_ref() else {
+            return Err(self.fail(LoadErrorKind::NoGraph));
+        };
+        let initializers: HashSet<&str> =
+            graph.initializer.iter().map(|t| t.name.as_str()).collect();
+        let inputs: Vec<&pb::ValueInfoProto> = graph
+            .input
+            .iter()
+            .filter(|i| !initializers.contains(i.name.as_str()))
+            .collect();
+        let [input] = inputs.as_slice() else {
+            return Err(self.fail(LoadErrorKind::InputCount {
+                found: inputs.len(),
+            }));
+        };
+        let expected = self.metadata.input.shape();
+        let Some((elem_type, dims)) = proto_dims(input) else {
+            // No declared type: tract's typing with the pinned fact decides.
+            return Ok(());
+        };
+        if elem_type != pb::tensor_proto::DataType::Float as i32 {
+            let found = pb::tensor_proto::DataType::try_from(elem_type)
+                .map(|t| format!("{t:?}"))
+                .unwrap_or_else(|_| format!("code {elem_type}"));
+            return Err(self.fail(LoadErrorKind::InputType {
+                name: input.name.clone(),
+                found,
+            }));
+        }
+        let fits = dims.len() == expected.len()
+            && dims
+                .iter()
+                .zip(expected)
+                .all(|(d, e)| d.parse::<usize>().map_or(true, |d| d == e));
+        if !fits {
+            return Err(self.fail(LoadErrorKind::InputShape {
+                name: input.name.clone(),
+                expected: shape_text(&expected),
+                found: shape_text(&dims),
+            }));
+        }
+        Ok(())
+    }
+
+    /// The outputs as the file declares them: `"name [d0,d1,...]"` (`?` for unknown dimensions).
+    pub fn declared_outputs(&self) -> Vec<String> {
+        self.proto
+            .graph
+            .as_ref()
+            .map(|g| {
+                g.output
+                    .iter()
+                    .map(|o| match proto_dims(o) {
+                        Some((_, dims)) => format!("{} {}", o.name, shape_text(&dims)),
+                        None => format!("{} [?]", o.name),
+                    })
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    fn output_names(&self) -> Vec<String> {
+        self.proto
+            .graph
+            .as_ref()
+            .map(|g| g.output.iter().map(|o| o.name.clone()).collect())
+            .unwrap_or_default()
+    }
+
+    /// Checks shapes, pins the input to batch 1, optimises and prepares a reusable state.
+    pub fn into_model(self, expect: &Expect, optimisation: Optimisation) -> Result<Model, LoadError> {
+        self.check_input()?;
+        let input_shape = self.metadata.input.shape();
+        let names = self.output_names();
+        let inference = onnx()
+            .model_for_proto_model(&self.proto)
+            .map_err(|e| self.fail(LoadErrorKind::Graph(format!("{e:#}"))))?;
+        let typed = inference
+            .with_input_fact(0, f32::fact(input_shape).into())
+            .and_then(|m| m.into_typed())
+            .map_err(|e| {
+                self.fail(LoadErrorKind::Typing {
+                    input: shape_text(&input_shape),
+                    detail: format!("{e:#}"),
+                })
+            })?;
+        let found: Vec<(String, String, Option<Vec<usize>>)> = (0..typed.outputs.len())
+            .map(|i| {
+                let name = names.get(i).cloned().unwrap_or_else(|| format!("#{i}"));
+                let fact = typed.output_fact(i).ok();
+                let text = fact.map_or("?".to_string(), |f| shape_text(&f.shape.to_tvec()));
+                let concrete = fact.and_then(|f| f.shape.as_concrete().map(<[usize]>::to_vec));
+                (name, text, concrete)
+            })
+            .collect();
+        let describe_found = || {
+            found
+                .iter()
+                .map(|(n, s, _)| format!("{n} {s}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        };
+        if found.len() != expect.outputs.len() {
+            let expected = expect
+                .outputs
+                .iter()
+                .map(|o| format!("{} {}", o.name.as_deref().unwrap_or("output"), shape_text(&o.shape)))
+                .collect::<Vec<_>>()
+                .join(", ");
+            return Err(self.fail(LoadErrorKind::OutputCount {
+                expected_count: expect.outputs.len(),
+                expected,
+                found_count: found.len(),
+                found: describe_found(),
+            }));
+        }
+        let mut output_index = Vec::with_capacity(expect.outputs.len());
+        for (position, wanted) in expect.outputs.iter().enumerate() {
+            let index = match &wanted.name {
+                Some(name) => found.iter().position(|(n, _, _)| n == name).ok_or_else(|| {
+                    self.fail(LoadErrorKind::MissingOutput {
+                        name: name.clone(),
+                        found: describe_found(),
+                    })
+                })?,
+                None => position,
+            };
+            let (name, text, concrete) = &found[index];
+            if concrete.as_deref() != Some(wanted.shape.as_slice()) {
+                return Err(self.fail(LoadErrorKind::OutputShape {
+                    name: name.clone(),
+                    expected: shape_text(&wanted.shape),
+                    found: text.clone(),
+                }));
+            }
+            output_index.push(index);
+        }
+        if self.metadata.task != expect.task {
+            return Err(self.fail(LoadErrorKind::Task {
+                expected: expect.task,
+                found: self.metadata.task,
+            }));
+        }
+        let started = Instant::now();
+        let (state, plan_kind) = self.optimise(typed, optimisation)?;
+        tracing::info!(
+            model = %self.path.display(),
+            name = %self.metadata.model_name,
+            plan = plan_kind,
+            input = %shape_text(&input_shape),
+            outputs = %describe_found(),
+            optimise_ms = started.elapsed().as_millis() as u64,
+            "model loaded"
+        );
+        let input = Tensor::zero::<f32>(&input_shape)
+            .map_err(|e| self.fail(LoadErrorKind::Optimise(format!("{e:#}"))))?;
+        let outputs = expect
+            .outputs
+            .iter()
+            .map(|o| vec![0.0f32; o.shape.iter().product()])
+            .collect();
+        Ok(Model {
+            path: self.path,
+            metadata: self.metadata,
+            state,
+            plan_kind,
+            input: Arc::new(input),
+            outputs,
+            output_index,
+        })
+    }
+
+    fn optimise(
+        &self,
+        typed: TypedModel,
+        optimisation: Optimisation,
+    ) -> Result<(TypedSimpleState, &'static str), LoadError> {
+        let err = |e: TractError| self.fail(LoadErrorKind::Optimise(format!("{e:#}")));
+        let plain = || -> TractResult<TypedSimpleState> {
+            typed.clone().into_optimized()?.into_runnable()?.spawn()
+        };
+        if optimisation == Optimisation::Plain {
+            return Ok((plain().map_err(err)?, "plain"));
+        }
+        let nhwc = || -> TractResult<TypedSimpleState> {
+            let mut model = typed.clone().into_decluttered()?;
+            let transform = tract_onnx::tract_core::transform::get_transform("conv_nhwc")?
+                .ok_or_else(|| TractError::msg("tract has no conv_nhwc transform"))?;
+            transform.transform(&mut model)?;
+            model.declutter()?;
+            model.into_optimized()?.into_runnable()?.spawn()
+        };
+        let mut reference = plain().map_err(err)?;
+        let mut candidate = match nhwc() {
+            Ok(state) => state,
+            Err(e) => {
+                tracing::warn!(model = %self.path.display(), error = %format!("{e:#}"), "conv_nhwc transform failed, using the plain plan");
+                return Ok((reference, "plain"));
+            }
+        };
+        let input = probe_input(&self.metadata.input.shape());
+        let (ref_out, ref_us) = time_runs(&mut reference, &input, 5).map_err(err)?;
+        let (cand_out, cand_us) = time_runs(&mut candidate, &input, 5).map_err(err)?;
+        let diff = max_abs_diff(&ref_out, &cand_out);
+        let scale = ref_out.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        if !(diff <= 1e-4 * scale) {
+            tracing::warn!(model = %self.path.display(), max_abs_diff = diff, "conv_nhwc plan disagrees with the plain plan, using the plain plan");
+            return Ok((reference, "plain"));
+        }
+        tracing::debug!(
+            plain_us = ref_us,
+            nhwc_us = cand_us,
+            max_abs_diff = diff,
+            "conv_nhwc check"
+        );
+        if optimisation == Optimisation::Auto && ref_us <= cand_us {
+            Ok((reference, "plain (faster than conv_nhwc)"))
+        } else {
+            Ok((candidate, "conv_nhwc (verified)"))
+        }
+    }
+}
+
+/// A deterministic input in the range of normalised pixels, for checking plans against each
+/// other.
+fn probe_input(shape: &[usize]) -> Tensor {
+    let len: usize = shape.iter().product();
+    let mut x = 0x2545_f491_u32;
+    let data: Vec<f32> = (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x as f32 / u32::MAX as f32) * 2.0 - 1.0
+        })
+        .collect();
+    Tensor::from_shape(shape, &data).unwrap_or_else(|_| Tensor::from(0.0f32))
+}
+
+/// Runs `runs` times; returns all outputs flattened and the best time in µs.
+fn time_runs(
+    state: &mut TypedSimpleState,
+    input: &Tensor,
+    runs: usize,
+) -> TractResult<(Vec<f32>, u64)> {
+    let mut best = u64::MAX;
+    let mut values = Vec::new();
+    for _ in 0..runs {
+        let started = Instant::now();
+        let outputs = state.run(tvec![input.clone().into_tvalue()])?;
+        best = best.min(started.elapsed().as_micros() as u64);
+        values.clear();
+        for out in &outputs {
+            values.extend_from_slice(out.try_as_plain_ram()?.as_slice::<f32>()?);
+        }
+    }
+    Ok((values, best))
+}
+
+/// Largest absolute difference; NaN or a length mismatch counts as infinite.
+pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    if a.len() != b.len() {
+        return f32::INFINITY;
+    }
+    a.iter().zip(b).fold(0.0f32, |m, (x, y)| {
+        let d = (x - y).abs();
+        if d.is_nan() {
+            f32::INFINITY
+        } else {
+            m.max(d)
+        }
+    })
+}
+
+/// A checked, optimised model with its reused state and buffers.
+pub struct Model {
+    path: PathBuf,
+    metadata: ModelMetadata,
+    state: TypedSimpleState,
+    plan_kind: &'static str,
+    /// Reused between runs: tract drops its reference after each run, so the next frame is
+    /// written in place.
+    input: Arc<Tensor>,
+    outputs: Vec<Vec<f32>>,
+    output_index: Vec<usize>,
+}
+
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("path", &self.path)
+            .field("name", &self.metadata.model_name)
+            .field("plan", &self.plan_kind)
+            .field("input", &self.metadata.input.shape())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Model {
+    /// Reads, checks and optimises in one go.
+    pub fn load(
+        path: impl AsRef<Path>,
+        expect: &Expect,
+        optimisation: Optimisation,
+    ) -> Result<Self, LoadError> {
+        ModelFile::read(path)?.into_model(expect, optimisation)
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    pub fn metadata(&self) -> &ModelMetadata {
+        &self.metadata
+    }
+
+    pub fn name(&self) -> &str {
+        &self.metadata.model_name
+    }
+
+    /// Which plan was chosen ("plain", "conv_nhwc (verified)", ...).
+    pub fn plan_kind(&self) -> &'static str {
+        self.plan_kind
+    }
+
+    fn tract_error(&self, e: TractError) -> RunError {
+        RunError::Tract {
+            model: self.path.display().to_string(),
+            detail: format!("{e:#}"),
+        }
+    }
+
+    /// Lets `fill` write the input tensor (NCHW f32, `InputSpec::len()` values) in place.
+    pub fn fill_input<R>(&mut self, fill: impl FnOnce(&mut [f32]) -> R) -> Result<R, RunError> {
+        if Arc::get_mut(&mut self.input).is_none() {
+            // tract kept a reference (never seen): start from a fresh tensor.
+            let fresh = Tensor::zero::<f32>(&self.metadata.input.shape())
+                .map_err(|e| self.tract_error(e))?;
+            self.input = Arc::new(fresh);
+        }
+        let path = self.path.display().to_string();
+        let Some(tensor) = Arc::get_mut(&mut self.input) else {
+            return Err(RunError::Tract {
+                model: path,
+                detail: "input tensor is shared".to_string(),
+            });
+        };
+        let mut view = tensor.try_as_plain_ram_mut().map_err(|e| RunError::Tract {
+            model: path.clone(),
+            detail: format!("{e:#}"),
+        })?;
+        let slice = view.as_slice_mut::<f32>().map_err(|e| RunError::Tract {
+            model: path,
+            detail: format!("{e:#}"),
+        })?;
+        Ok(fill(slice))
+    }
+
+    /// Runs the plan on the current input; the outputs are then readable with [`Model::output`].
+    pub fn run(&mut self) -> Result<(), RunError> {
+        let outputs = self
+            .state
+            .run(tvec![self.input.clone().into_tvalue()])
+            .map_err(|e| self.tract_error(e))?;
+        for (slot, &index) in self.output_index.iter().enumerate() {
+            let expected = self.outputs[slot].len();
+            let output_error = |detail: String| RunError::Output {
+                model: self.path.display().to_string(),
+                index,
+                expected,
+                detail,
+            };
+            let value = outputs
+                .get(index)
+                .ok_or_else(|| output_error("missing".to_string()))?;
+            let values = value
+                .try_as_plain_ram()
+                .and_then(|v| v.as_slice::<f32>())
+                .map_err(|e| output_error(format!("{e:#}")))?;
+            if values.len() != expected {
+                return Err(output_error(format!("found {} values", values.len())));
+            }
+            self.outputs[slot].copy_from_slice(values);
+        }
+        Ok(())
+    }
+
+    /// Output `slot` (in the caller's [`Expect`] order) of the last run, flattened.
+    pub fn output(&self, slot: usize) -> &[f32] {
+        self.outputs.get(slot).map_or(&[], Vec::as_slice)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::metadata::{KEY_INPUT_SHAPE, KEY_TASK};
+    use crate::synthetic;
+
+    fn temp_file(name: &str, bytes: &[u8]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("inference-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join(name);
+        std::fs::write(&path, bytes).expect("write temp model");
+        path
+    }
+
+    fn tiny(gain: f32, bias: f32) -> Vec<u8> {
+        let meta = synthetic::steering_metadata("tiny", 12, 16);
+        synthetic::steering_model(&meta, [1, 1, 12, 16], 1, gain, bias)
+    }
+
+    fn kind(result: Result<Model, LoadError>) -> LoadErrorKind {
+        match result {
+            Ok(_) => panic!("expected an error"),
+            Err(e) => e.kind,
+        }
+    }
+
+    #[test]
+    fn runs_a_tiny_steering_model_with_reused_buffers() {
+        let path = temp_file("tiny.onnx", &tiny(2.0, 0.25));
+        let mut model = Model::load(&path, &Expect::steering(), Optimisation::Plain).expect("load");
+        assert_eq!(model.name(), "tiny");
+        for value in [0.0f32, 0.5, 1.0] {
+            model
+                .fill_input(|x| {
+                    assert_eq!(x.len(), 12 * 16);
+                    x.fill(value)
+                })
+                .expect("fill");
+            model.run().expect("run");
+            assert!((model.output(0)[0] - (2.0 * value + 0.25)).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn conv_nhwc_and_auto_plans_agree() {
+        let path = temp_file("tiny-auto.onnx", &tiny(1.0, 0.0));
+        for opt in [Optimisation::ConvNhwc, Optimisation::Auto] {
+            let mut model = Model::load(&path, &Expect::steering(), opt).expect("load");
+            model.fill_input(|x| x.fill(0.75)).unwrap();
+            model.run().unwrap();
+            assert!((model.output(0)[0] - 0.75).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn missing_empty_truncated_and_random_files_are_named() {
+        let missing = std::env::temp_dir().join("surely-not-here-7c1d.onnx");
+        let err = Model::load(&missing, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(matches!(err.kind, LoadErrorKind::NotFound));
+        assert!(err.to_string().contains("surely-not-here-7c1d.onnx"), "{err}");
+
+        let empty = temp_file("empty.onnx", b"");
+        assert!(matches!(
+            kind(Model::load(&empty, &Expect::steering(), Optimisation::Plain)),
+            LoadErrorKind::Empty
+        ));
+
+        let bytes = tiny(1.0, 0.0);
+        for cut in [bytes.len() / 3, bytes.len() / 2, bytes.len() - 7] {
+            let truncated = temp_file(&format!("truncated-{cut}.onnx"), &bytes[..cut]);
+            let err = Model::load(&truncated, &Expect::steering(), Optimisation::Plain)
+                .err()
+                .expect("a truncated model must be refused");
+            assert!(err.to_string().contains("truncated-"), "{err}");
+        }
+
+        let mut x = 0x1234_5678u32;
+        let random: Vec<u8> = (0..4096)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                x as u8
+            })
+            .collect();
+        let path = temp_file("random.onnx", &random);
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(
+            matches!(err.kind, LoadErrorKind::Decode(_) | LoadErrorKind::NoGraph),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn wrong_shapes_and_task_are_refused_with_expected_and_found() {
+        // Graph input disagrees with the metadata.
+        let meta = synthetic::steering_metadata("tiny", 12, 16);
+        let path = temp_file("bad-input.onnx", &synthetic::steering_model(&meta, [1, 1, 10, 16], 1, 1.0, 0.0));
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(matches!(err.kind, LoadErrorKind::InputShape { .. }), "{err}");
+        let text = err.to_string();
+        assert!(text.contains("[1,1,10,16]") && text.contains("[1,1,12,16]"), "{text}");
+
+        // Output [1, 3] where [1, 1] is needed.
+        let path = temp_file("bad-output.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 3, 1.0, 0.0));
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(matches!(err.kind, LoadErrorKind::OutputShape { .. }), "{err}");
+        assert!(err.to_string().contains("[1,3]") && err.to_string().contains("[1,1]"));
+
+        // A detection model where steering is expected.
+        let mut meta = synthetic::steering_metadata("tiny", 12, 16);
+        meta.insert(KEY_TASK.to_string(), "detection".to_string());
+        let path = temp_file("bad-task.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0));
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(matches!(err.kind, LoadErrorKind::Task { .. }), "{err}");
+
+        // Metadata missing a key.
+        let mut meta = synthetic::steering_metadata("tiny", 12, 16);
+        meta.remove(KEY_INPUT_SHAPE);
+        let path = temp_file("no-shape.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0));
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(err.to_string().contains("dualdrive.input_shape"), "{err}");
+    }
+
+    #[test]
+    fn detector_outputs_are_matched_by_name() {
+        let anchors = r#"{"feature_maps": [[1, 1]], "scales": [0.5, 1.0], "aspect_ratios": [[]], "clip": true}"#;
+        let meta = synthetic::detector_metadata(8, 8, "background,car", anchors);
+        let cls = [0.0, 1.0, 2.0, 3.0];
+        let boxes = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8];
+        let path = temp_file("det.onnx", &synthetic::detector_model(&meta, 8, 8, &cls, 2, &boxes));
+        let expect = Expect {
+            task: Task::Detection,
+            outputs: vec![
+                ExpectedOutput { name: Some("bbox_regression".into()), shape: vec![1, 2, 4] },
+                ExpectedOutput { name: Some("cls_logits".into()), shape: vec![1, 2, 2] },
+            ],
+        };
+        let mut model = Model::load(&path, &expect, Optimisation::Auto).expect("load");
+        model.fill_input(|x| x.fill(0.3)).unwrap();
+        model.run().unwrap();
+        assert_eq!(model.output(0), &boxes);
+        assert_eq!(model.output(1), &cls);
+
+        // The same detector offered as a steering model: refused on its outputs.
+        let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
+        assert!(matches!(err.kind, LoadErrorKind::OutputCount { .. }), "{err}");
+        assert!(err.to_string().contains("cls_logits"), "{err}");
+    }
+}

@@ -1,0 +1,88 @@
+//! Process plumbing both model processes share: logging set-up and SIGINT/SIGTERM handling.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+/// Logs to stderr; `RUST_LOG` is honoured (default `info`), `json` switches to JSON lines.
+pub fn init_tracing(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    // A second initialisation (tests) is harmless: keep the first subscriber.
+    let _ = if json {
+        builder.json().try_init()
+    } else {
+        builder.try_init()
+    };
+}
+
+/// Why the shutdown handler could not be installed.
+#[derive(Debug, thiserror::Error)]
+#[error("cannot install the SIGINT/SIGTERM handler: {0}")]
+pub struct SignalError(#[from] ctrlc::Error);
+
+/// A flag that turns false on SIGINT or SIGTERM (or SIGHUP).
+pub fn shutdown_flag() -> Result<Arc<AtomicBool>, SignalError> {
+    let running = Arc::new(AtomicBool::new(true));
+    let flag = running.clone();
+    ctrlc::set_handler(move || flag.store(false, Ordering::SeqCst))?;
+    Ok(running)
+}
+
+/// The model path to open. A path the user gave is used as given (relative to the current
+/// directory). When it is the built-in default and does not exist here, the same relative path
+/// under the repository the binary was built in (`target/<profile>/../..`) is tried, so the
+/// defaults also work when a binary is started from elsewhere.
+pub fn resolve_model_path(path: &std::path::Path, default: &str) -> std::path::PathBuf {
+    if path.exists() || path != std::path::Path::new(default) {
+        return path.to_path_buf();
+    }
+    let beside_repo = std::env::current_exe().ok().and_then(|exe| {
+        let repo = exe.parent()?.parent()?.parent()?;
+        Some(repo.join(default))
+    });
+    match beside_repo {
+        Some(candidate) if candidate.exists() => {
+            tracing::info!(model = %candidate.display(), "default model found next to the binary's repository");
+            candidate
+        }
+        _ => path.to_path_buf(),
+    }
+}
+
+/// Runs the model `runs` times (after 10% warm-up runs, at least 3) on a mid-gray frame and
+/// returns the per-run latency of the model alone.
+pub fn bench(
+    model: &mut crate::Model,
+    prep: &mut crate::Preprocessor,
+    runs: usize,
+) -> Result<crate::Summary, crate::RunError> {
+    let spec = prep.spec().clone();
+    let pixels = vec![128u8; spec.width * spec.height];
+    let image = crate::ImageView {
+        format: schemas::PixelFormat::Gray8,
+        width: spec.width,
+        height: spec.height,
+        pixels: &pixels,
+    };
+    model.fill_input(|input| prep.prepare(&image, input))?.map_err(|e| crate::RunError::Tract {
+        model: model_name_for(model),
+        detail: e.to_string(),
+    })?;
+    for _ in 0..(runs / 10).max(3) {
+        model.run()?;
+    }
+    let mut window = crate::LatencyWindow::new(runs.max(1));
+    for _ in 0..runs {
+        let started = std::time::Instant::now();
+        model.run()?;
+        window.record(crate::elapsed_us(started));
+    }
+    Ok(window.take())
+}
+
+fn model_name_for(model: &crate::Model) -> String {
+    model.path().display().to_string()
+}

@@ -1,0 +1,175 @@
+//! System tests of the supervisor: restart with exponential back-off after kill -9, clean stop
+//! at --duration and on SIGTERM, pid files and per-process logs in the run directory.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use schemas::ActuatorMode;
+use system_tests::*;
+
+fn alive(pid: i32) -> bool {
+    // SAFETY: kill with signal 0 only checks that the process exists.
+    unsafe { libc::kill(pid, 0) == 0 }
+}
+
+fn read_pid(run: &Path, name: &str) -> Option<i32> {
+    std::fs::read_to_string(run.join(format!("{name}.pid")))
+        .ok()?
+        .trim()
+        .parse()
+        .ok()
+}
+
+fn events(run: &Path) -> Vec<serde_json::Value> {
+    read_log(&run.join("events.jsonl"))
+}
+
+fn supervisor(scratch: &Scratch, run: &Path, extra: &[&str]) -> Proc {
+    let steer = model("pilotnet_modified.onnx");
+    let brake = model("detector.onnx");
+    let mut args = vec![
+        "--source",
+        "synthetic",
+        "--output",
+        "log",
+        "--run-dir",
+        run.to_str().expect("utf-8"),
+        "--steer-model",
+        steer.to_str().expect("utf-8"),
+        "--brake-model",
+        brake.to_str().expect("utf-8"),
+        "--grace-ms",
+        "3000",
+    ];
+    args.extend_from_slice(extra);
+    spawn(scratch, "supervisor", &args)
+}
+
+const NAMES: [&str; 4] = ["actuator", "steer-proc", "brake-proc", "frame-server"];
+
+#[test]
+fn restarts_a_killed_process_with_backoff_and_stops_cleanly_on_sigterm() {
+    let _serial = serial();
+    let scratch = Scratch::new("supervisor-restart");
+    let run = scratch.path("run");
+    let mut obs = Observer::new("test-observer", false);
+    let mut sup = supervisor(
+        &scratch,
+        &run,
+        &["--backoff-base-ms", "400", "--backoff-cap-ms", "5000", "--actuator-args", "--failsafe-brake-ms 300"],
+    );
+    assert!(
+        wait_for(Duration::from_secs(20), || NAMES.iter().all(|n| read_pid(&run, n).is_some())),
+        "pid files missing:\n{}",
+        sup.log_text()
+    );
+    obs.wait_state(Duration::from_secs(120), |s| s.mode == ActuatorMode::Normal)
+        .unwrap_or_else(|| panic!("pipeline never normal:\n{}", sup.log_text()));
+    for n in NAMES {
+        assert!(run.join(format!("{n}.log")).exists(), "{n}.log missing");
+    }
+
+    // Two quick kills: back-off 400 ms, then 800 ms.
+    let mut delays = Vec::new();
+    for round in 0..2 {
+        let old = read_pid(&run, "steer-proc").expect("steer-proc pid");
+        let killed_at = Instant::now();
+        // SAFETY: kill(2) of the supervised steer-proc.
+        unsafe {
+            libc::kill(old, libc::SIGKILL);
+        }
+        assert!(
+            wait_for(Duration::from_secs(15), || read_pid(&run, "steer-proc").is_some_and(|p| p != old)),
+            "steer-proc not restarted (round {round}):\n{}",
+            sup.log_text()
+        );
+        let restarted_after = killed_at.elapsed();
+        let backoff: Vec<u64> = events(&run)
+            .iter()
+            .filter(|e| e["event"] == "backoff" && e["process"] == "steer-proc")
+            .filter_map(|e| e["delay_ms"].as_u64())
+            .collect();
+        assert_eq!(backoff.len(), round + 1, "{backoff:?}");
+        let delay = backoff[round];
+        assert!(
+            restarted_after >= Duration::from_millis(delay),
+            "restarted after {restarted_after:?}, before its back-off of {delay} ms"
+        );
+        delays.push((delay, restarted_after));
+    }
+    assert_eq!(delays[0].0, 400);
+    assert_eq!(delays[1].0, 800, "back-off doubles after a quick failure");
+    report(
+        &scratch,
+        &format!(
+            "[supervisor] steer-proc kill -9 twice: back-off {} ms → restarted after {:.2} s, back-off {} ms → {:.2} s",
+            delays[0].0,
+            delays[0].1.as_secs_f64(),
+            delays[1].0,
+            delays[1].1.as_secs_f64()
+        ),
+    );
+    obs.wait_state(Duration::from_secs(120), |s| s.mode == ActuatorMode::Normal)
+        .unwrap_or_else(|| panic!("not normal after the restarts:\n{}", sup.log_text()));
+
+    // SIGTERM: everything stops, keys released, exit 0.
+    let pids: Vec<i32> = NAMES.iter().filter_map(|n| read_pid(&run, n)).collect();
+    let t = Instant::now();
+    let status = sup.terminate(Duration::from_secs(15)).expect("supervisor stops on SIGTERM");
+    assert!(status.success(), "supervisor exit {status:?}:\n{}", sup.log_text());
+    report(&scratch, &format!("[supervisor] SIGTERM: stopped everything in {:.2} s", t.elapsed().as_secs_f64()));
+    for pid in pids {
+        assert!(!alive(pid), "process {pid} survived the supervisor");
+    }
+    let keys = read_log(&run.join("keys.jsonl"));
+    let tl = held_timeline(&keys);
+    assert_eq!(tl.last().map(|(_, h)| h.clone()).unwrap_or_default(), Vec::<String>::new());
+    assert!(keys.iter().any(|l| l["event"] == "release_all"));
+    let end = events(&run).into_iter().find(|e| e["event"] == "end").expect("end event");
+    assert_eq!(end["restarts"]["steer-proc"], 2);
+}
+
+#[test]
+fn stops_by_itself_at_duration_and_refuses_bad_flags() {
+    let _serial = serial();
+    let scratch = Scratch::new("supervisor-duration");
+    let run = scratch.path("run");
+    let t = Instant::now();
+    let mut sup = supervisor(&scratch, &run, &["--duration", "6"]);
+    let status = sup
+        .wait_exit(Duration::from_secs(150))
+        .unwrap_or_else(|| panic!("supervisor did not stop at --duration:\n{}", sup.log_text()));
+    let took = t.elapsed().as_secs_f64();
+    let out = sup.log_text();
+    assert!(status.success(), "exit {status:?}:\n{out}");
+    assert!(took >= 6.0, "stopped after {took:.1} s, before --duration 6");
+    assert!(out.contains("dualdrive run: finished"), "{out}");
+    let end = events(&run).into_iter().find(|e| e["event"] == "end").expect("end event");
+    assert_eq!(end["outcome"], "finished");
+    let started: Vec<i32> = events(&run)
+        .iter()
+        .filter(|e| e["event"] == "start")
+        .filter_map(|e| e["pid"].as_i64().map(|p| p as i32))
+        .collect();
+    assert_eq!(started.len(), 4, "four processes, none restarted");
+    for pid in started {
+        assert!(!alive(pid), "process {pid} still running");
+    }
+    for n in NAMES {
+        assert!(!run.join(format!("{n}.pid")).exists(), "stale {n}.pid");
+    }
+    report(&scratch, &format!("[supervisor] --duration 6: finished in {took:.1} s (incl. model loading)"));
+
+    // Bad flags: a clear message and a non-zero exit.
+    let out = Command::new(bin("supervisor"))
+        .args(["--source", "synthetic", "--output", "sim", "--run-dir"])
+        .arg(scratch.path("bad"))
+        .current_dir(&scratch.dir)
+        .stdin(Stdio::null())
+        .output()
+        .expect("run supervisor");
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("needs --source sim"), "{err}");
+}

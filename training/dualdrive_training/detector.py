@@ -1,0 +1,354 @@
+"""A small MobileNetV1-style SSD vehicle detector (classes: background, car, truck).
+
+Designed for latency in tract on one core: a 1x120x160 gray input (the same frame the steering
+models see), depthwise-separable backbone with a width multiplier, five feature maps
+(stride 4, 8, 16, 32, 64) and SSDLite-style heads (depthwise 3x3 + pointwise 1x1).
+Exported without NMS: ``cls_logits`` [1, A, C] and ``bbox_regression`` [1, A, 4]; the anchors
+follow torchvision's ``DefaultBoxGenerator`` (order: feature map, row, column, anchor) and are
+written into the ONNX metadata so the Rust side can rebuild them.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+CLASSES = ("background", "car", "truck")
+BOX_CODER_WEIGHTS = (10.0, 10.0, 5.0, 5.0)
+
+
+@dataclass
+class AnchorSpec:
+    """torchvision DefaultBoxGenerator parameters (what goes into ``dualdrive.anchors``)."""
+
+    feature_maps: list[list[int]]
+    scales: list[float]
+    aspect_ratios: list[list[float]]
+    clip: bool = True
+
+    def to_json_dict(self) -> dict:
+        return {"feature_maps": [list(map(int, f)) for f in self.feature_maps],
+                "scales": [float(s) for s in self.scales],
+                "aspect_ratios": [[float(a) for a in ar] for ar in self.aspect_ratios],
+                "clip": bool(self.clip)}
+
+    def anchors_per_location(self) -> list[int]:
+        return [2 + 2 * len(ar) for ar in self.aspect_ratios]
+
+
+def generate_anchors(spec: AnchorSpec) -> torch.Tensor:
+    """[A, 4] anchors as (cx, cy, w, h), normalised, exactly as torchvision generates them."""
+    out = []
+    for k, (fh, fw) in enumerate(spec.feature_maps):
+        s_k = spec.scales[k]
+        s_prime = math.sqrt(spec.scales[k] * spec.scales[k + 1])
+        wh = [[s_k, s_k], [s_prime, s_prime]]
+        for ar in spec.aspect_ratios[k]:
+            sq = math.sqrt(ar)
+            wh.extend([[s_k * sq, s_k / sq], [s_k / sq, s_k * sq]])
+        wh_t = torch.tensor(wh, dtype=torch.float32)
+        if spec.clip:
+            wh_t = wh_t.clamp(min=0, max=1)
+        xs = (torch.arange(fw, dtype=torch.float32) + 0.5) / fw
+        ys = (torch.arange(fh, dtype=torch.float32) + 0.5) / fh
+        sy, sx = torch.meshgrid(ys, xs, indexing="ij")
+        centres = torch.stack([sx.reshape(-1), sy.reshape(-1)], dim=-1)  # [HW, 2]
+        na = len(wh)
+        c = centres.repeat_interleave(na, dim=0)
+        w = wh_t.repeat(fh * fw, 1)
+        out.append(torch.cat([c, w], dim=1))
+    return torch.cat(out, dim=0)
+
+
+def cxcywh_to_xyxy(b: torch.Tensor) -> torch.Tensor:
+    return torch.cat([b[..., :2] - b[..., 2:] / 2, b[..., :2] + b[..., 2:] / 2], dim=-1)
+
+
+def encode(gt_xyxy: torch.Tensor, anchors_cxcywh: torch.Tensor,
+           weights=BOX_CODER_WEIGHTS) -> torch.Tensor:
+    """torchvision BoxCoder.encode: gt boxes relative to anchors -> (dx, dy, dw, dh)."""
+    wx, wy, ww, wh = weights
+    gw = gt_xyxy[..., 2] - gt_xyxy[..., 0]
+    gh = gt_xyxy[..., 3] - gt_xyxy[..., 1]
+    gcx = gt_xyxy[..., 0] + 0.5 * gw
+    gcy = gt_xyxy[..., 1] + 0.5 * gh
+    acx, acy, aw, ah = anchors_cxcywh.unbind(-1)
+    return torch.stack([wx * (gcx - acx) / aw, wy * (gcy - acy) / ah,
+                        ww * torch.log(gw / aw), wh * torch.log(gh / ah)], dim=-1)
+
+
+def decode(rel: torch.Tensor, anchors_cxcywh: torch.Tensor,
+           weights=BOX_CODER_WEIGHTS) -> torch.Tensor:
+    """torchvision BoxCoder.decode_single -> xyxy in the anchors' (normalised) units."""
+    wx, wy, ww, wh = weights
+    clamp = math.log(1000.0 / 16)
+    acx, acy, aw, ah = anchors_cxcywh.unbind(-1)
+    dx, dy = rel[..., 0] / wx, rel[..., 1] / wy
+    dw = (rel[..., 2] / ww).clamp(max=clamp)
+    dh = (rel[..., 3] / wh).clamp(max=clamp)
+    cx, cy = dx * aw + acx, dy * ah + acy
+    w, h = torch.exp(dw) * aw, torch.exp(dh) * ah
+    return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], dim=-1)
+
+
+# ------------------------------------------------------------------------------ the network
+def _conv_bn(cin: int, cout: int, k: int, stride: int, groups: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride=stride, padding=k // 2, groups=groups, bias=False),
+        nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+def _dw_sep(cin: int, cout: int, stride: int) -> nn.Sequential:
+    return nn.Sequential(_conv_bn(cin, cin, 3, stride, groups=cin), _conv_bn(cin, cout, 1, 1))
+
+
+def _make_div(c: float, d: int = 8) -> int:
+    return max(d, int(c + d / 2) // d * d)
+
+
+class _Head(nn.Sequential):
+    def __init__(self, cin: int, cout: int) -> None:
+        super().__init__(_conv_bn(cin, cin, 3, 1, groups=cin), nn.Conv2d(cin, cout, 1))
+
+
+@dataclass
+class DetectorConfig:
+    width_mult: float = 0.5
+    input_hw: tuple[int, int] = (120, 160)
+    in_channels: int = 1
+    num_classes: int = len(CLASSES)
+    # stride 4 (30x40): 2 square-ish anchors for far vehicles (a car at 40 m is ~6x5 px);
+    # strides 8..64: 4 anchors (s, s', 2:1, 1:2).
+    scales: list[float] = field(default_factory=lambda: [0.03, 0.06, 0.13, 0.28, 0.5, 0.85])
+    aspect_ratios: list[list[float]] = field(
+        default_factory=lambda: [[], [2.0], [2.0], [2.0], [2.0]])
+
+
+class MobileNetSSD(nn.Module):
+    """MobileNetV1-SSD with width multiplier; forward -> (cls_logits [N,A,C], bbox_reg [N,A,4])."""
+
+    def __init__(self, cfg: DetectorConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or DetectorConfig()
+        c = lambda n: _make_div(n * cfg.width_mult)  # noqa: E731
+        # MobileNetV1 without its stride-1 block at /2 (2.7x faster to train on CPU here).
+        self.stem = nn.Sequential(
+            _conv_bn(cfg.in_channels, c(32), 3, 2),      # /2
+            _dw_sep(c(32), c(64), 2),                    # /4
+            _dw_sep(c(64), c(128), 1),
+        )
+        self.stage8 = nn.Sequential(_dw_sep(c(128), c(256), 2), _dw_sep(c(256), c(256), 1))
+        self.stage16 = nn.Sequential(_dw_sep(c(256), c(512), 2), _dw_sep(c(512), c(512), 1),
+                                     _dw_sep(c(512), c(512), 1))
+        self.stage32 = _dw_sep(c(512), c(512), 2)
+        self.stage64 = _dw_sep(c(512), c(256), 2)
+        chans = [c(128), c(256), c(512), c(512), c(256)]
+        nas = [2 + 2 * len(ar) for ar in cfg.aspect_ratios]
+        self.cls_heads = nn.ModuleList(_Head(ch, na * cfg.num_classes) for ch, na in zip(chans, nas))
+        self.reg_heads = nn.ModuleList(_Head(ch, na * 4) for ch, na in zip(chans, nas))
+        with torch.no_grad():
+            was = self.training
+            self.eval()
+            fms = self._features(torch.zeros(1, cfg.in_channels, *cfg.input_hw))
+            self.train(was)
+        self.anchor_spec = AnchorSpec(feature_maps=[list(f.shape[-2:]) for f in fms],
+                                      scales=list(cfg.scales),
+                                      aspect_ratios=[list(a) for a in cfg.aspect_ratios])
+        self.register_buffer("anchors", generate_anchors(self.anchor_spec), persistent=False)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        # Background prior: start with low object confidence (focal-loss style prior).
+        for h in self.cls_heads:
+            last = h[-1]
+            nn.init.normal_(last.weight, std=0.01)
+            b = last.bias.data.view(-1, self.cfg.num_classes)
+            b.zero_()
+            b[:, 0] = math.log(99.0 * (self.cfg.num_classes - 1))
+
+    def _features(self, x: torch.Tensor) -> list[torch.Tensor]:
+        f4 = self.stem(x)
+        f8 = self.stage8(f4)
+        f16 = self.stage16(f8)
+        f32 = self.stage32(f16)
+        f64 = self.stage64(f32)
+        return [f4, f8, f16, f32, f64]
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fms = self._features(x)
+        n = x.shape[0]
+        cls, reg = [], []
+        for f, hc, hr in zip(fms, self.cls_heads, self.reg_heads):
+            # torchvision SSDHead layout: [N, A*K, H, W] -> [N, H, W, A, K] -> [N, H*W*A, K]
+            c = hc(f)
+            r = hr(f)
+            cls.append(c.permute(0, 2, 3, 1).reshape(n, -1, self.cfg.num_classes))
+            reg.append(r.permute(0, 2, 3, 1).reshape(n, -1, 4))
+        return torch.cat(cls, dim=1), torch.cat(reg, dim=1)
+
+
+# --------------------------------------------------------------------------------- training
+def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    area_a = (a[:, 2] - a[:, 0]).clamp(min=0) * (a[:, 3] - a[:, 1]).clamp(min=0)
+    area_b = (b[:, 2] - b[:, 0]).clamp(min=0) * (b[:, 3] - b[:, 1]).clamp(min=0)
+    lt = torch.max(a[:, None, :2], b[None, :, :2])
+    rb = torch.min(a[:, None, 2:], b[None, :, 2:])
+    wh = (rb - lt).clamp(min=0)
+    inter = wh[..., 0] * wh[..., 1]
+    return inter / (area_a[:, None] + area_b[None, :] - inter).clamp(min=1e-9)
+
+
+def ssd_loss(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, targets: list[dict],
+             anchors: torch.Tensor, *, iou_threshold: float = 0.5, neg_ratio: int = 3
+             ) -> tuple[torch.Tensor, torch.Tensor]:
+    """torchvision-SSD loss: IoU matching (+ best anchor per box), smooth-L1 on matched anchors,
+    cross-entropy with 3:1 hard-negative mining; both normalised by the number of positives.
+
+    ``targets[i]``: {"boxes": [n, 4] xyxy normalised, "labels": [n] int64 (1..C-1)}.
+    """
+    anchors_xyxy = cxcywh_to_xyxy(anchors)
+    b, a, _ = cls_logits.shape
+    labels = torch.zeros(b, a, dtype=torch.long)
+    reg_t = torch.zeros(b, a, 4)
+    for i, t in enumerate(targets):
+        boxes = t["boxes"]
+        if len(boxes) == 0:
+            continue
+        iou = box_iou(boxes, anchors_xyxy)                    # [n, A]
+        best_iou, best_gt = iou.max(dim=0)
+        best_anchor = iou.argmax(dim=1)
+        best_gt[best_anchor] = torch.arange(len(boxes))
+        best_iou[best_anchor] = 1.0
+        pos = best_iou >= iou_threshold
+        labels[i, pos] = t["labels"][best_gt[pos]]
+        reg_t[i, pos] = encode(boxes[best_gt[pos]], anchors[pos])
+    pos = labels > 0
+    n_pos = pos.sum().clamp(min=1).float()
+    box_loss = F.smooth_l1_loss(bbox_reg[pos], reg_t[pos], reduction="sum", beta=1.0) / n_pos
+    ce = F.cross_entropy(cls_logits.reshape(-1, cls_logits.shape[-1]), labels.reshape(-1),
+                         reduction="none").view(b, a)
+    neg_ce = ce.detach().clone()
+    neg_ce[pos] = -float("inf")
+    k = (pos.sum(dim=1, keepdim=True) * neg_ratio).clamp(min=neg_ratio)  # images w/o boxes too
+    order = neg_ce.sort(dim=1, descending=True)[1]
+    rank = order.sort(dim=1)[1]
+    hard_neg = rank < k
+    cls_loss = (ce[pos].sum() + ce[hard_neg & ~pos].sum()) / n_pos
+    return cls_loss, box_loss
+
+
+@torch.no_grad()
+def postprocess(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, anchors: torch.Tensor, *,
+                score_thresh: float = 0.05, nms_thresh: float = 0.45, max_det: int = 50
+                ) -> list[dict]:
+    """Decode + per-class NMS (what the Rust side does). Boxes normalised xyxy."""
+    from torchvision.ops import batched_nms
+
+    out = []
+    probs = cls_logits.softmax(-1)
+    for i in range(cls_logits.shape[0]):
+        boxes = decode(bbox_reg[i], anchors).clamp(0, 1)
+        sc = probs[i, :, 1:]
+        keep = sc > score_thresh
+        a_idx, c_idx = torch.nonzero(keep, as_tuple=True)
+        s = sc[a_idx, c_idx]
+        bx = boxes[a_idx]
+        if len(s) > 400:
+            top = s.topk(400).indices
+            a_idx, c_idx, s, bx = a_idx[top], c_idx[top], s[top], bx[top]
+        k = batched_nms(bx, s, c_idx, nms_thresh)[:max_det]
+        out.append({"boxes": bx[k], "scores": s[k], "labels": c_idx[k] + 1})
+    return out
+
+
+def average_precision(scores: list[float], tp: list[bool], n_gt: int) -> float:
+    """VOC all-point interpolated AP."""
+    if n_gt == 0:
+        return float("nan")
+    if not scores:
+        return 0.0
+    order = sorted(range(len(scores)), key=lambda i: -scores[i])
+    tps = torch.tensor([float(tp[i]) for i in order])
+    ctp = tps.cumsum(0)
+    cfp = (1 - tps).cumsum(0)
+    rec = ctp / n_gt
+    prec = ctp / (ctp + cfp)
+    mrec = torch.cat([torch.tensor([0.0]), rec, torch.tensor([1.0])])
+    mpre = torch.cat([torch.tensor([0.0]), prec, torch.tensor([0.0])])
+    for i in range(len(mpre) - 2, -1, -1):
+        mpre[i] = max(mpre[i], mpre[i + 1])
+    idx = torch.nonzero(mrec[1:] != mrec[:-1]).flatten()
+    return float(((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]).sum())
+
+
+def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0.5,
+                        score_thr: float = 0.5, near_m: float = 40.0) -> dict:
+    """mAP@0.5 per class, and class-agnostic recall/precision for in-lane vehicles within
+    ``near_m`` at ``score_thr``.
+
+    gts[i]: {"boxes", "labels", "in_lane" (bool tensor), "distance" (float tensor)}.
+    Precision "there": TP = a detection (score >= thr) matched (IoU >= thr) to an in-lane GT within
+    near_m; FP = a detection matched to no GT at all; detections matched to other vehicles are not
+    counted (they are correct, but outside the region of interest).
+    """
+    ap = {}
+    for c in range(1, len(CLASSES)):
+        scores, tps, n_gt = [], [], 0
+        for d, g in zip(dets, gts):
+            gm = g["labels"] == c
+            gb = g["boxes"][gm]
+            n_gt += len(gb)
+            dm = d["labels"] == c
+            db, ds = d["boxes"][dm], d["scores"][dm]
+            used = torch.zeros(len(gb), dtype=torch.bool)
+            if len(db):
+                order = ds.argsort(descending=True)
+                iou = box_iou(db[order], gb) if len(gb) else torch.zeros(len(db), 0)
+                for r, j in enumerate(order.tolist()):
+                    scores.append(float(ds[j]))
+                    hit = False
+                    if iou.shape[1]:
+                        v, m = iou[r].masked_fill(used, -1).max(0)
+                        if v >= iou_thr:
+                            used[m] = True
+                            hit = True
+                    tps.append(hit)
+        ap[CLASSES[c]] = average_precision(scores, tps, n_gt)
+    valid = [v for v in ap.values() if not math.isnan(v)]
+    # in-lane within near_m, class-agnostic
+    tp_n = fn_n = fp_n = 0
+    for d, g in zip(dets, gts):
+        keep = d["scores"] >= score_thr
+        db = d["boxes"][keep]
+        roi = g["in_lane"] & (g["distance"] <= near_m)
+        if len(g["boxes"]) and len(db):
+            iou = box_iou(g["boxes"], db)  # [G, D]
+        else:
+            iou = torch.zeros(len(g["boxes"]), len(db))
+        # recall: ROI GT covered by some detection
+        if roi.any():
+            covered = (iou[roi] >= iou_thr).any(dim=1) if len(db) else torch.zeros(int(roi.sum()), dtype=torch.bool)
+            tp_n += int(covered.sum())
+            fn_n += int((~covered).sum())
+        if len(db):
+            best_iou, best_g = (iou.max(dim=0) if len(g["boxes"]) else
+                                (torch.zeros(len(db)), torch.zeros(len(db), dtype=torch.long)))
+            matched = best_iou >= iou_thr
+            fp_n += int((~matched).sum())
+    # precision: TP detections counted per covered GT (one per GT), FP = unmatched detections
+    recall = tp_n / (tp_n + fn_n) if tp_n + fn_n else float("nan")
+    precision = tp_n / (tp_n + fp_n) if tp_n + fp_n else float("nan")
+    return {"mAP@0.5": sum(valid) / len(valid) if valid else float("nan"),
+            "AP@0.5": ap,
+            f"in_lane_{int(near_m)}m_recall": recall,
+            f"in_lane_{int(near_m)}m_precision": precision,
+            f"in_lane_{int(near_m)}m_gt": tp_n + fn_n,
+            "score_threshold": score_thr}

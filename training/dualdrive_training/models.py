@@ -1,0 +1,102 @@
+"""Steering networks from Jukić et al.: PilotNet and the modified (separable) PilotNet.
+
+Both take a normalised grayscale frame of shape [N, 1, 120, 160] and return [N, 1], the steering
+angle in [-1, 1] (unbounded linear output, as in the paper). Layer tables: shared/paper/NOTES.md.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+INPUT_SHAPE = (1, 120, 160)  # C, H, W
+
+#: Parameter counts printed in the paper (checked in the tests).
+PAPER_PARAMS = {"pilotnet": 801_419, "pilotnet_modified": 303_180}
+
+
+class PilotNet(nn.Module):
+    """NVIDIA PilotNet with 'valid' padding, for a 1x120x160 input (801,419 parameters)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.features = nn.Sequential(
+            nn.Conv2d(1, 24, 5, stride=2), nn.ReLU(inplace=True),
+            nn.Conv2d(24, 36, 5, stride=2), nn.ReLU(inplace=True),
+            nn.Conv2d(36, 48, 5, stride=2), nn.ReLU(inplace=True),
+            nn.Conv2d(48, 64, 3), nn.ReLU(inplace=True),
+            nn.Conv2d(64, 64, 3), nn.ReLU(inplace=True),
+        )
+        self.head = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(64 * 8 * 13, 100), nn.ReLU(inplace=True),
+            nn.Linear(100, 50), nn.ReLU(inplace=True),
+            nn.Linear(50, 10), nn.ReLU(inplace=True),
+            nn.Linear(10, 1),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+class SeparableConv2d(nn.Sequential):
+    """Keras SeparableConv2D: depthwise k x k (no bias) then pointwise 1x1 (with bias), 'same'."""
+
+    def __init__(self, cin: int, cout: int, k: int, stride: int) -> None:
+        super().__init__(
+            nn.Conv2d(cin, cin, k, stride=stride, padding=k // 2, groups=cin, bias=False),
+            nn.Conv2d(cin, cout, 1, bias=True),
+        )
+
+
+class PilotNetModified(nn.Module):
+    """The paper's modified PilotNet: separable convs + 1x1 bottlenecks (303,180 parameters)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.features = nn.Sequential(
+            SeparableConv2d(1, 24, 5, 2), nn.ReLU(inplace=True),
+            nn.Conv2d(24, 12, 1), nn.ReLU(inplace=True),
+            SeparableConv2d(12, 48, 5, 2), nn.ReLU(inplace=True),
+            SeparableConv2d(48, 36, 5, 2), nn.ReLU(inplace=True),
+            nn.Conv2d(36, 18, 1), nn.ReLU(inplace=True),
+            SeparableConv2d(18, 64, 5, 2), nn.ReLU(inplace=True),
+            SeparableConv2d(64, 36, 3, 1), nn.ReLU(inplace=True),
+        )
+        self.head = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(36 * 8 * 10, 100), nn.ReLU(inplace=True),
+            nn.Linear(100, 50), nn.ReLU(inplace=True),
+            nn.Linear(50, 10), nn.ReLU(inplace=True),
+            nn.Linear(10, 1),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.features(x))
+
+
+STEERING_MODELS = {"pilotnet": PilotNet, "pilotnet_modified": PilotNetModified}
+
+
+def build_steering_model(name: str) -> nn.Module:
+    """Return a freshly initialised steering model by its ONNX model name."""
+    try:
+        return STEERING_MODELS[name]()
+    except KeyError:
+        raise ValueError(
+            f"unknown steering model {name!r}; expected one of {sorted(STEERING_MODELS)}"
+        ) from None
+
+
+def second_conv_output(model: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """Feature maps after the second convolution layer (+ReLU), as in the paper's Fig. 3.
+
+    PilotNet: conv 24->36 (5x5/2). Modified: the 1x1 bottleneck 24->12 that follows the first
+    separable conv (the second layer in the paper's table).
+    """
+    feats = model.features
+    # Layer 0 conv, 1 relu, 2 conv, 3 relu in both models.
+    return feats[:4](x)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,313 @@
+"""dualdrive-train-detector: train the MobileNet-SSD vehicle detector on a dataset's COCO boxes.
+
+Uses the same split by drive as the steering models (same --seed, --test-fraction), SSD
+matching (IoU 0.5 + best anchor per box), smooth-L1 + cross-entropy with 3:1 hard negatives,
+Adam with warm-up + cosine schedule, augmentation with p=0.5 (zoom, flip, brightness).
+Writes last.pt / best.pt, log.csv, curves.png and metrics.json (mAP@0.5, recall/precision for
+in-lane vehicles within 40 m) to --out.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import data as D
+from .detection_data import augment_detection, load_targets
+from .detector import DetectorConfig, MobileNetSSD, evaluate_detections, postprocess, ssd_loss
+from .errors import CheckpointError, DualdriveError
+from .logutil import setup_logging
+from .ship import DETECTOR_MEAN, DETECTOR_STD
+from .trainutil import (CsvLog, Schedule, Timer, load_checkpoint, plot_curves, save_checkpoint,
+                        seed_everything, set_lr, setup_threads)
+
+log = logging.getLogger("dualdrive.train_detector")
+FIELDS = ["epoch", "train_loss", "train_cls", "train_box", "val_loss", "val_mAP50", "lr",
+          "epoch_s", "elapsed_s", "samples"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dualdrive-train-detector",
+        description=__doc__.split("\n\n")[0] + " See training/README.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, type=Path,
+                   help="dataset directory with labels.csv, frames/ and detections.json")
+    p.add_argument("--out", type=Path, default=Path("runs/detector"), help="run directory")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--time-budget-min", type=float, default=None,
+                   help="wall-clock budget: the LR schedule anneals by then and training stops")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (Adam)")
+    p.add_argument("--weight-decay", type=float, default=1e-5)
+    p.add_argument("--width-mult", type=float, default=0.5, help="MobileNet width multiplier")
+    p.add_argument("--aug-prob", type=float, default=0.5)
+    p.add_argument("--patience", type=int, default=8)
+    p.add_argument("--test-fraction", type=float, default=15 / 80)
+    p.add_argument("--val-fraction", type=float, default=0.1)
+    p.add_argument("--max-frames", type=int, default=None,
+                   help="use at most this many frames (whole drives, all conditions)")
+    p.add_argument("--empty-frame-share", type=float, default=0.25,
+                   help="keep at most this share of frames without vehicles in training")
+    p.add_argument("--max-steps-per-epoch", type=int, default=None)
+    p.add_argument("--eval-every", type=int, default=2, help="compute val mAP every N epochs")
+    p.add_argument("--score-threshold", type=float, default=0.5,
+                   help="detection threshold for the in-lane recall/precision")
+    p.add_argument("--init", type=Path, default=None,
+                   help="initialise from a checkpoint (ours, or a COCO-pretrained state_dict); "
+                        "tensors are matched by name and shape, 3-channel first convs are "
+                        "summed to 1 channel")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--export-dir", type=Path, default=None,
+                   help="after training, export detector.onnx + fixtures into this directory")
+    p.add_argument("--cache-dir", type=Path, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+def init_from(model: torch.nn.Module, path: Path) -> tuple[int, int]:
+    """Load matching tensors from ``path``; returns (loaded, skipped)."""
+    if not path.is_file():
+        raise CheckpointError(f"{path}: --init checkpoint does not exist")
+    try:
+        ck = torch.load(path, map_location="cpu")
+    except Exception as e:  # noqa: BLE001
+        raise CheckpointError(f"{path}: cannot read checkpoint ({e})") from e
+    sd = ck.get("model", ck.get("state_dict", ck)) if isinstance(ck, dict) else None
+    if not isinstance(sd, dict):
+        raise CheckpointError(f"{path}: no state_dict found (keys: model, state_dict or flat)")
+    own = model.state_dict()
+    loaded, skipped = 0, 0
+    new = {}
+    for k, v in sd.items():
+        k2 = k[len("module."):] if k.startswith("module.") else k
+        if k2 in own and isinstance(v, torch.Tensor):
+            if v.shape == own[k2].shape:
+                new[k2] = v
+                loaded += 1
+                continue
+            if v.dim() == 4 and v.shape[1] == 3 and own[k2].shape[1] == 1 and \
+                    v.shape[0] == own[k2].shape[0] and v.shape[2:] == own[k2].shape[2:]:
+                new[k2] = v.sum(dim=1, keepdim=True)  # RGB conv -> gray conv
+                loaded += 1
+                continue
+        skipped += 1
+    model.load_state_dict(new, strict=False)
+    log.info("--init %s: loaded %d tensors, skipped %d (name/shape mismatch)", path, loaded,
+             skipped)
+    if loaded == 0:
+        raise CheckpointError(f"{path}: no tensor matches the detector (wrong architecture?)")
+    return loaded, skipped
+
+
+def to_det_input(x01: torch.Tensor) -> torch.Tensor:
+    return ((x01 - DETECTOR_MEAN) / DETECTOR_STD).contiguous(memory_format=torch.channels_last)
+
+
+@torch.no_grad()
+def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx: np.ndarray,
+             batch: int = 256, score_thr: float = 0.5) -> tuple[float, dict]:
+    model.eval()
+    dets, gts, losses = [], [], []
+    for s in range(0, len(idx), batch):
+        ii = idx[s:s + batch]
+        x = to_det_input(images[ii].float() / 255.0)
+        cls, reg = model(x)
+        tg = [targets[i] for i in ii]
+        lc, lb = ssd_loss(cls, reg, tg, model.anchors)
+        losses.append(float(lc + lb) * len(ii))
+        dets.extend(postprocess(cls, reg, model.anchors, score_thresh=0.05))
+        gts.extend(tg)
+    metrics = evaluate_detections(dets, gts, score_thr=score_thr)
+    metrics["at_thresholds"] = {
+        f"{t:.1f}": {k: v for k, v in evaluate_detections(dets, gts, score_thr=t).items()
+                     if k.startswith("in_lane")}
+        for t in (0.3, 0.4, 0.5, 0.6, 0.7)}
+    return sum(losses) / max(1, len(idx)), metrics
+
+
+def train(args: argparse.Namespace) -> dict:
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    setup_logging(args.verbose, str(out / "train.log"))
+    setup_threads(args.threads)
+    seed_everything(args.seed)
+    log.info("args: %s", vars(args))
+    ds = D.load_dataset(args.data, cache_dir=args.cache_dir or out / "cache",
+                        max_frames=args.max_frames, show_progress=not args.no_progress)
+    targets = load_targets(args.data, ds.frames, ds.width, ds.height)
+    tr, va, te = D.split_by_drive(ds.drives, ds.conditions, test_fraction=args.test_fraction,
+                                  val_fraction=args.val_fraction, seed=args.seed, ticks=ds.ticks)
+    has = np.array([len(t["boxes"]) > 0 for t in targets])
+    rng = np.random.default_rng(args.seed)
+    empty = tr[~has[tr]]
+    n_keep_empty = int(args.empty_frame_share / max(1e-9, 1 - args.empty_frame_share)
+                       * has[tr].sum())
+    if len(empty) > n_keep_empty:
+        tr = np.sort(np.concatenate([tr[has[tr]], rng.choice(empty, n_keep_empty, replace=False)]))
+    n_boxes = sum(len(targets[i]["boxes"]) for i in tr)
+    log.info("frames: train %d (%d boxes), val %d, test %d", len(tr), n_boxes, len(va), len(te))
+    if len(tr) == 0:
+        raise DualdriveError(f"{args.data}: no training frames after the split by drive")
+
+    model = MobileNetSSD(DetectorConfig(width_mult=args.width_mult,
+                                        input_hw=(ds.height, ds.width)))
+    if args.init and not args.resume:
+        init_from(model, args.init)
+    model = model.to(memory_format=torch.channels_last)
+    n_params = sum(p.numel() for p in model.parameters())
+    log.info("detector: %d parameters, %d anchors, feature maps %s", n_params,
+             len(model.anchors), model.anchor_spec.feature_maps)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch = -(-len(tr) // args.batch_size)
+    if args.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, args.max_steps_per_epoch)
+    sched = Schedule(args.lr, steps_per_epoch * args.epochs,
+                     time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None)
+    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
+    if args.resume:
+        ck = load_checkpoint(out / "last.pt", kind="detection", model_name="detector")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, step, best, bad = ck["epoch"] + 1, ck["step"], ck["best"], ck["bad_epochs"]
+        elapsed0 = ck.get("elapsed_s", 0.0)
+        log.info("resumed from %s at epoch %d", out / "last.pt", start_epoch)
+    csvlog = CsvLog(out / "log.csv", FIELDS, resume=args.resume)
+    timer = Timer(elapsed0)
+    gen = torch.Generator().manual_seed(args.seed * 1000 + start_epoch)
+    stopped = "max epochs"
+    lr = args.lr
+    for epoch in range(start_epoch, args.epochs + 1):
+        if sched.progress(step, timer.elapsed()) >= 1.0:
+            stopped = "time budget / schedule done"
+            break
+        model.train()
+        t_ep = Timer()
+        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        it = range(steps_per_epoch)
+        if not args.no_progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc=f"detector epoch {epoch}", unit="batch", mininterval=5.0)
+        tot = tc = tb = 0.0
+        n = 0
+        for b in it:
+            idx = perm[b * args.batch_size:(b + 1) * args.batch_size].tolist()
+            x01 = ds.images[idx].float().div_(255.0)
+            x01, tg = augment_detection(x01, [targets[i] for i in idx], p=args.aug_prob,
+                                        generator=gen)
+            lr = sched.lr(sched.progress(step, timer.elapsed()))
+            set_lr(opt, lr)
+            cls, reg = model(to_det_input(x01))
+            lc, lb = ssd_loss(cls, reg, tg, model.anchors)
+            loss = lc + lb
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += float(loss) * len(idx)
+            tc += float(lc) * len(idx)
+            tb += float(lb) * len(idx)
+            n += len(idx)
+            if hasattr(it, "set_postfix"):
+                it.set_postfix(loss=f"{tot / n:.3f}", lr=f"{lr:.2e}")
+            if sched.progress(step, timer.elapsed()) >= 1.0:
+                break
+        val_loss, val_map = float("nan"), float("nan")
+        if len(va):
+            last = sched.progress(step, timer.elapsed()) >= 1.0 or epoch == args.epochs
+            if epoch % args.eval_every == 0 or last:
+                val_loss, vm = run_eval(model, ds.images, targets, va,
+                                        score_thr=args.score_threshold)
+                val_map = vm["mAP@0.5"]
+            else:
+                val_loss, _ = _val_loss(model, ds.images, targets, va)
+        row = {"epoch": epoch, "train_loss": tot / max(1, n), "train_cls": tc / max(1, n),
+               "train_box": tb / max(1, n), "val_loss": val_loss, "val_mAP50": val_map, "lr": lr,
+               "epoch_s": t_ep.elapsed(), "elapsed_s": timer.elapsed(), "samples": n}
+        csvlog.append(row)
+        log.info("epoch %d: train %.4f (cls %.4f box %.4f) val loss %.4f mAP50 %.4f lr %.2e "
+                 "(%.0f s)", epoch, row["train_loss"], row["train_cls"], row["train_box"],
+                 val_loss, val_map, lr, row["epoch_s"])
+        score = val_loss if len(va) else row["train_loss"]
+        if score < best - 1e-6:
+            best, bad = score, 0
+            save_checkpoint(out / "best.pt", kind="detection", model_name="detector",
+                            model=model.state_dict(), epoch=epoch, width_mult=args.width_mult)
+        else:
+            bad += 1
+        save_checkpoint(out / "last.pt", kind="detection", model_name="detector",
+                        model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch,
+                        step=step, best=best, bad_epochs=bad, elapsed_s=timer.elapsed(),
+                        width_mult=args.width_mult, args=vars(args))
+        plot_curves(csvlog.read(), out / "curves.png", "detector: SSD loss",
+                    [("train_loss", "train (augmented)"), ("val_loss", "validation")])
+        if bad >= args.patience:
+            stopped = f"early stopping (no improvement for {bad} epochs)"
+            break
+    log.info("training stopped: %s", stopped)
+    if (out / "best.pt").is_file():
+        model.load_state_dict(load_checkpoint(out / "best.pt", kind="detection")["model"])
+    test = {}
+    if len(te):
+        test_loss, test = run_eval(model, ds.images, targets, te, score_thr=args.score_threshold)
+        test["loss"] = test_loss
+        test["n_frames"] = int(len(te))
+        log.info("test: mAP@0.5 %.4f, in-lane<=40m recall %.3f precision %.3f (n=%d)",
+                 test["mAP@0.5"], test["in_lane_40m_recall"], test["in_lane_40m_precision"],
+                 test["in_lane_40m_gt"])
+    rows = csvlog.read()
+    result = {"model": "detector", "parameters": n_params, "anchors": len(model.anchors),
+              "width_mult": args.width_mult, "dataset": str(args.data),
+              "dataset_sha256": ds.labels_sha256,
+              "frames": {"train": int(len(tr)), "val": int(len(va)), "test": int(len(te))},
+              "epochs_run": len(rows), "stopped": stopped, "train_time_s": timer.elapsed(),
+              "mean_epoch_s": float(np.mean([float(r["epoch_s"]) for r in rows])) if rows else None,
+              "test": test, "torch": torch.__version__, "threads": torch.get_num_threads()}
+    (out / "metrics.json").write_text(json.dumps(result, indent=2) + "\n")
+    if args.export_dir:
+        from .ship import ship_detector
+
+        frame = ds.images[te[0] if len(te) else 0, 0].numpy()
+        keep = ("mAP@0.5", "AP@0.5", "in_lane_40m_recall", "in_lane_40m_precision",
+                "in_lane_40m_gt", "score_threshold", "n_frames")
+        metrics = {k: test.get(k) for k in keep} | {"epochs": len(rows)}
+        r = ship_detector(model, args.export_dir, dataset_sha256=ds.labels_sha256,
+                          test_metrics=metrics, fixture_frame=frame)
+        result["export"] = r
+        log.info("exported %s", r["path"])
+    return result
+
+
+@torch.no_grad()
+def _val_loss(model, images, targets, idx, batch: int = 256):
+    model.eval()
+    tot = 0.0
+    for s in range(0, len(idx), batch):
+        ii = idx[s:s + batch]
+        cls, reg = model(to_det_input(images[ii].float() / 255.0))
+        lc, lb = ssd_loss(cls, reg, [targets[i] for i in ii], model.anchors)
+        tot += float(lc + lb) * len(ii)
+    return tot / max(1, len(idx)), None
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        train(args)
+    except DualdriveError as e:
+        logging.getLogger("dualdrive").error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

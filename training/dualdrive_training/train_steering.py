@@ -1,0 +1,262 @@
+"""dualdrive-train-steering: train PilotNet or the modified PilotNet on a dualdrive dataset.
+
+Recipe (the paper's, with a better schedule): split by drive (test 15/80 of the frames,
+stratified by condition; a validation share of the training drives drives early stopping),
+batch 300, Adam, MSE, per-sample augmentation with p=0.5 (zoom, flip with negated angle,
+brightness), warm-up + cosine learning rate, channels-last on CPU. Writes to --out:
+last.pt / best.pt (checkpoints), log.csv (one row per epoch), curves.png, metrics.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import data as D
+from .errors import DualdriveError
+from .logutil import setup_logging
+from .models import STEERING_MODELS, build_steering_model, count_parameters
+from .trainutil import (CsvLog, Schedule, Timer, load_checkpoint, plot_curves, save_checkpoint,
+                        seed_everything, set_lr, setup_threads)
+
+log = logging.getLogger("dualdrive.train_steering")
+FIELDS = ["epoch", "train_loss", "val_mse", "val_mae", "lr", "epoch_s", "elapsed_s", "samples"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dualdrive-train-steering",
+        description=__doc__.split("\n\n")[0] + " Recipe and outputs: see training/README.md.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, type=Path,
+                   help="dataset directory (labels.csv + frames/, docs/interfaces.md); "
+                        "balanced/mirrored with `sim balance` / `sim mirror` or not")
+    p.add_argument("--model", required=True, choices=sorted(STEERING_MODELS))
+    p.add_argument("--target", default="auto", choices=["auto", "steering", "expert_steering"],
+                   help="label column; auto = expert_steering when labels.csv has it (the clean "
+                        "expert command, better when the data was collected with noise "
+                        "injection), else steering")
+    p.add_argument("--out", type=Path, default=None, help="run directory (default runs/<model>)")
+    p.add_argument("--epochs", type=int, default=30, help="maximum number of epochs")
+    p.add_argument("--time-budget-min", type=float, default=None,
+                   help="wall-clock budget: the LR schedule anneals by then and training stops")
+    p.add_argument("--batch-size", type=int, default=300)
+    p.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (Adam)")
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--aug-prob", type=float, default=0.5, help="per-sample augmentation chance")
+    p.add_argument("--patience", type=int, default=8,
+                   help="early stopping: epochs without validation improvement")
+    p.add_argument("--test-fraction", type=float, default=15 / 80)
+    p.add_argument("--val-fraction", type=float, default=0.1,
+                   help="share of the training drives held out for early stopping")
+    p.add_argument("--max-frames", type=int, default=None,
+                   help="use at most this many frames (whole drives, all conditions)")
+    p.add_argument("--max-steps-per-epoch", type=int, default=None,
+                   help="cap the steps per epoch (smoke tests)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--export-dir", type=Path, default=None,
+                   help="after training, export <model>.onnx + fixtures into this directory "
+                        "(e.g. models)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="where the decoded uint8 frames are cached (default <out>/cache)")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
+    p.add_argument("-v", "--verbose", action="store_true")
+    return p
+
+
+@torch.no_grad()
+def predict(model: torch.nn.Module, images: torch.Tensor, idx: np.ndarray,
+            batch: int = 1000) -> torch.Tensor:
+    model.eval()
+    out = []
+    for s in range(0, len(idx), batch):
+        x = D.to_input(images[idx[s:s + batch]]).contiguous(memory_format=torch.channels_last)
+        out.append(model(x).view(-1))
+    return torch.cat(out) if out else torch.zeros(0)
+
+
+def metrics_by_condition(pred: torch.Tensor, y: torch.Tensor, conds: np.ndarray) -> dict:
+    err = pred - y
+    res = {"mse": float((err ** 2).mean()), "mae": float(err.abs().mean()), "n": int(len(y)),
+           "per_condition": {}}
+    for c in sorted(set(conds.tolist())):
+        m = torch.from_numpy(conds == c)
+        e = err[m]
+        res["per_condition"][c] = {"mse": float((e ** 2).mean()), "mae": float(e.abs().mean()),
+                                   "n": int(m.sum())}
+    return res
+
+
+def train(args: argparse.Namespace) -> dict:
+    out: Path = args.out or Path("runs") / args.model
+    out.mkdir(parents=True, exist_ok=True)
+    setup_logging(args.verbose, str(out / "train.log"))
+    setup_threads(args.threads)
+    seed_everything(args.seed)
+    log.info("args: %s", vars(args))
+    target = args.target
+    if target == "auto":
+        header = (args.data / "labels.csv").open().readline() if (
+            args.data / "labels.csv").is_file() else ""
+        target = "expert_steering" if "expert_steering" in header.strip().split(",") else "steering"
+    log.info("label column: %s", target)
+    ds = D.load_dataset(args.data, cache_dir=args.cache_dir or out / "cache",
+                        max_frames=args.max_frames, show_progress=not args.no_progress,
+                        target=target)
+    tr, va, te = D.split_by_drive(ds.drives, ds.conditions, test_fraction=args.test_fraction,
+                                  val_fraction=args.val_fraction, seed=args.seed, ticks=ds.ticks)
+    log.info("%d frames, %d drives: train %d, val %d, test %d frames", len(ds),
+             len(set(ds.drives.tolist())), len(tr), len(va), len(te))
+    if len(tr) == 0:
+        raise DualdriveError(f"{args.data}: no training frames after the split by drive")
+    if len(va) == 0:
+        log.warning("no validation drives (too few drives): early stopping uses the training loss")
+
+    model = build_steering_model(args.model).to(memory_format=torch.channels_last)
+    log.info("%s: %d parameters", args.model, count_parameters(model))
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch = -(-len(tr) // args.batch_size)
+    if args.max_steps_per_epoch:
+        steps_per_epoch = min(steps_per_epoch, args.max_steps_per_epoch)
+    sched = Schedule(args.lr, steps_per_epoch * args.epochs,
+                     time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None)
+    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
+    if args.resume:
+        ck = load_checkpoint(out / "last.pt", kind="steering", model_name=args.model)
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["optimizer"])
+        start_epoch, step, best, bad = ck["epoch"] + 1, ck["step"], ck["best"], ck["bad_epochs"]
+        elapsed0 = ck.get("elapsed_s", 0.0)
+        torch.set_rng_state(ck["torch_rng"])
+        log.info("resumed from %s at epoch %d (best val mse %.5f)", out / "last.pt",
+                 start_epoch, best)
+    csvlog = CsvLog(out / "log.csv", FIELDS, resume=args.resume)
+    timer = Timer(elapsed0)
+    gen = torch.Generator().manual_seed(args.seed * 1000 + start_epoch)
+    y_all = ds.steering
+    stopped = "max epochs"
+    for epoch in range(start_epoch, args.epochs + 1):
+        if sched.progress(step, timer.elapsed()) >= 1.0:
+            stopped = "time budget / schedule done"
+            break
+        model.train()
+        t_ep = Timer()
+        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        it = range(steps_per_epoch)
+        if not args.no_progress:
+            from tqdm import tqdm
+            it = tqdm(it, desc=f"{args.model} epoch {epoch}", unit="batch", mininterval=5.0)
+        tot, n = 0.0, 0
+        for b in it:
+            idx = perm[b * args.batch_size:(b + 1) * args.batch_size]
+            x01 = ds.images[idx].float().div_(255.0)
+            x01, y = D.augment_steering(x01, y_all[idx], p=args.aug_prob, generator=gen)
+            x = ((x01 - D.STEERING_MEAN) / D.STEERING_STD).contiguous(
+                memory_format=torch.channels_last)
+            lr = sched.lr(sched.progress(step, timer.elapsed()))
+            set_lr(opt, lr)
+            opt.zero_grad(set_to_none=True)
+            loss = F.mse_loss(model(x).view(-1), y)
+            loss.backward()
+            opt.step()
+            step += 1
+            tot += float(loss) * len(idx)
+            n += len(idx)
+            if hasattr(it, "set_postfix"):
+                it.set_postfix(loss=f"{tot / n:.4f}", lr=f"{lr:.2e}")
+            if sched.progress(step, timer.elapsed()) >= 1.0:
+                break
+        train_loss = tot / max(1, n)
+        if len(va):
+            pv = predict(model, ds.images, va)
+            val_mse = float(((pv - y_all[va]) ** 2).mean())
+            val_mae = float((pv - y_all[va]).abs().mean())
+        else:
+            val_mse, val_mae = train_loss, float("nan")
+        row = {"epoch": epoch, "train_loss": train_loss, "val_mse": val_mse, "val_mae": val_mae,
+               "lr": lr, "epoch_s": t_ep.elapsed(), "elapsed_s": timer.elapsed(), "samples": n}
+        csvlog.append(row)
+        log.info("epoch %d: train %.5f val mse %.5f mae %.4f lr %.2e (%.0f s)", epoch,
+                 train_loss, val_mse, val_mae, lr, row["epoch_s"])
+        if val_mse < best - 1e-6:
+            best, bad = val_mse, 0
+            save_checkpoint(out / "best.pt", kind="steering", model_name=args.model,
+                            model=model.state_dict(), epoch=epoch, val_mse=val_mse)
+        else:
+            bad += 1
+        save_checkpoint(out / "last.pt", kind="steering", model_name=args.model,
+                        model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch,
+                        step=step, best=best, bad_epochs=bad, elapsed_s=timer.elapsed(),
+                        torch_rng=torch.get_rng_state(), args=vars(args))
+        plot_curves(csvlog.read(), out / "curves.png", f"{args.model}: MSE",
+                    [("train_loss", "train (augmented)"), ("val_mse", "validation")])
+        if bad >= args.patience:
+            stopped = f"early stopping (no improvement for {bad} epochs)"
+            break
+    log.info("training stopped: %s", stopped)
+
+    best_path = out / "best.pt"
+    if best_path.is_file():
+        model.load_state_dict(load_checkpoint(best_path, kind="steering",
+                                              model_name=args.model)["model"])
+    pt = predict(model, ds.images, te) if len(te) else torch.zeros(0)
+    test = metrics_by_condition(pt, y_all[te], ds.conditions[te]) if len(te) else {}
+    if test:
+        # what a constant (the training mean) scores: the floor any model must beat
+        const = torch.full_like(y_all[te], float(y_all[tr].mean()))
+        base = metrics_by_condition(const, y_all[te], ds.conditions[te])
+        test["constant_baseline"] = {"mse": base["mse"], "mae": base["mae"]}
+        test["label_column"] = target
+    rows = csvlog.read()
+    result = {
+        "model": args.model, "parameters": count_parameters(model),
+        "dataset": str(args.data), "dataset_sha256": ds.labels_sha256, "target": target,
+        "frames": {"train": len(tr), "val": len(va), "test": len(te)},
+        "drives": {"train": len(set(ds.drives[tr].tolist())),
+                   "val": len(set(ds.drives[va].tolist())),
+                   "test": len(set(ds.drives[te].tolist()))},
+        "epochs_run": len(rows), "stopped": stopped,
+        "train_time_s": timer.elapsed(),
+        "mean_epoch_s": float(np.mean([float(r["epoch_s"]) for r in rows])) if rows else None,
+        "best_val_mse": best, "test": test,
+        "torch": torch.__version__, "threads": torch.get_num_threads(),
+    }
+    (out / "metrics.json").write_text(json.dumps(result, indent=2, allow_nan=True) + "\n")
+    if test:
+        log.info("test: mse %.5f mae %.4f (n=%d)", test["mse"], test["mae"], test["n"])
+        for c, m in test["per_condition"].items():
+            log.info("  %-22s mse %.5f mae %.4f n=%d", c, m["mse"], m["mae"], m["n"])
+    if args.export_dir:
+        from .ship import ship_steering
+
+        frame = ds.images[te[0] if len(te) else 0, 0].numpy()
+        metrics = {"mse": test.get("mse"), "mae": test.get("mae"), "n": test.get("n"),
+                   "per_condition": test.get("per_condition"), "epochs": len(rows)}
+        r = ship_steering(model, args.model, args.export_dir, dataset_sha256=ds.labels_sha256,
+                          test_metrics=metrics, fixture_frame=frame)
+        result["export"] = r
+        log.info("exported %s", r["path"])
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        train(args)
+    except DualdriveError as e:
+        logging.getLogger("dualdrive").error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

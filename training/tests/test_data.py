@@ -1,0 +1,122 @@
+import csv
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from dualdrive_training import data as D
+from dualdrive_training.detection_data import augment_detection, load_targets
+from dualdrive_training.errors import DatasetError
+
+
+def test_loads_tiny_dataset_into_uint8_tensor(tiny_dataset, tmp_path):
+    ds = D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)
+    assert ds.images.dtype == torch.uint8 and ds.images.shape[1:] == (1, 120, 160)
+    assert len(ds) == 8 * 3 * 8 and len(ds.steering) == len(ds)
+    assert len(set(ds.conditions.tolist())) == 8
+    again = D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)  # from cache
+    assert torch.equal(again.images, ds.images)
+    assert len(ds.labels_sha256) == 64
+
+
+def test_rgb_frames_are_converted_to_gray(tmp_path):
+    from dualdrive_training.synthetic import make_tiny_dataset
+
+    root = make_tiny_dataset(tmp_path / "rgb", drives_per_condition=1, frames_per_drive=2,
+                             rgb=True)
+    ds = D.load_dataset(root, show_progress=False)
+    assert ds.images.shape == (16, 1, 120, 160)
+
+
+def test_split_is_by_drive_and_in_proportion(tiny_dataset):
+    ds = D.load_dataset(tiny_dataset, show_progress=False)
+    tr, va, te = D.split_by_drive(ds.drives, ds.conditions, val_fraction=0.0)
+    assert len(va) == 0
+    assert set(ds.drives[tr]).isdisjoint(ds.drives[te])
+    assert len(tr) + len(te) == len(ds)
+    # every condition is represented in the test set
+    assert len(set(ds.conditions[te].tolist())) == 8
+
+
+def test_mirrored_drive_stays_with_its_source():
+    drives = np.array(["a", "a", "a-m", "a-m", "b", "b", "b_mirror", "c", "c"])
+    conds = np.array(["x"] * 9)
+    tr, va, te = D.split_by_drive(drives, conds, test_fraction=0.3, val_fraction=0.0)
+    groups_tr = {D._drive_group(d) for d in drives[tr]}
+    groups_te = {D._drive_group(d) for d in drives[te]}
+    assert groups_tr.isdisjoint(groups_te)
+
+
+def _copy(tiny_dataset, tmp_path):
+    dst = tmp_path / "copy"
+    shutil.copytree(tiny_dataset, dst)
+    return dst
+
+
+def test_missing_labels_file_is_a_clear_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="labels.csv is missing"):
+        D.load_dataset(tmp_path / "empty", show_progress=False)
+
+
+def test_missing_column_names_the_column(tiny_dataset, tmp_path):
+    root = _copy(tiny_dataset, tmp_path)
+    rows = list(csv.reader(open(root / "labels.csv")))
+    i = rows[0].index("steering")
+    with open(root / "labels.csv", "w", newline="") as f:
+        csv.writer(f).writerows([r[:i] + r[i + 1:] for r in rows])
+    with pytest.raises(DatasetError, match="steering"):
+        D.load_dataset(root, show_progress=False)
+
+
+def test_bad_steering_value_names_line_and_field(tiny_dataset, tmp_path):
+    root = _copy(tiny_dataset, tmp_path)
+    text = (root / "labels.csv").read_text().splitlines()
+    parts = text[3].split(",")
+    parts[4] = "abc"
+    text[3] = ",".join(parts)
+    (root / "labels.csv").write_text("\n".join(text) + "\n")
+    with pytest.raises(DatasetError, match=r"labels.csv:4.*'steering'.*found 'abc'"):
+        D.load_dataset(root, show_progress=False)
+
+
+def test_wrong_image_size_names_file_and_sizes(tiny_dataset, tmp_path):
+    root = _copy(tiny_dataset, tmp_path)
+    Image.fromarray(np.zeros((100, 100), np.uint8), "L").save(root / "frames/000005.png")
+    with pytest.raises(DatasetError, match=r"000005.png.*expected 160x120, found 100x100"):
+        D.load_dataset(root, show_progress=False)
+
+
+def test_rows_without_png_are_skipped(tiny_dataset, tmp_path):
+    root = _copy(tiny_dataset, tmp_path)
+    (root / "frames/000007.png").unlink()
+    ds = D.load_dataset(root, show_progress=False)
+    assert len(ds) == 8 * 3 * 8 - 1
+
+
+def test_augmentation_flips_negate_the_angle():
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(400, 1, 120, 160)
+    y = torch.linspace(-0.9, 0.9, 400)
+    x2, y2 = D.augment_steering(x, y, p=0.5, generator=g)
+    changed = (y2 != y)
+    assert torch.allclose(y2[changed], -y[changed])
+    frac_aug = float(((x2 - x).abs().flatten(1).max(1).values > 0).float().mean())
+    assert 0.35 < frac_aug < 0.65  # ~p = 0.5 of the samples are augmented
+
+
+def test_detection_targets_and_augmentation(tiny_dataset):
+    ds = D.load_dataset(tiny_dataset, show_progress=False)
+    tg = load_targets(tiny_dataset, ds.frames, 160, 120)
+    assert len(tg) == len(ds)
+    n = sum(len(t["boxes"]) for t in tg)
+    assert n > 0
+    allb = torch.cat([t["boxes"] for t in tg])
+    assert (allb >= 0).all() and (allb <= 1).all()
+    g = torch.Generator().manual_seed(0)
+    x2, tg2 = augment_detection(ds.images[:32].float() / 255, tg[:32], p=1.0, generator=g)
+    assert x2.shape == (32, 1, 120, 160)
+    for t in tg2:
+        assert (t["boxes"] >= 0).all() and (t["boxes"] <= 1).all()

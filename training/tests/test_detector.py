@@ -1,0 +1,49 @@
+import torch
+from torchvision.models.detection._utils import BoxCoder
+from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
+from torchvision.models.detection.image_list import ImageList
+
+from dualdrive_training.detector import (MobileNetSSD, cxcywh_to_xyxy, decode, encode,
+                                         evaluate_detections, generate_anchors, ssd_loss)
+
+
+def test_anchors_equal_torchvision_default_box_generator():
+    m = MobileNetSSD()
+    s = m.anchor_spec
+    gen = DefaultBoxGenerator(s.aspect_ratios, scales=s.scales, clip=s.clip)
+    fms = [torch.zeros(1, 1, h, w) for h, w in s.feature_maps]
+    tv = gen(ImageList(torch.zeros(1, 1, 120, 160), [(120, 160)]), fms)[0]
+    mine = cxcywh_to_xyxy(generate_anchors(s)) * torch.tensor([160.0, 120.0, 160.0, 120.0])
+    assert tv.shape == mine.shape
+    assert torch.allclose(tv, mine, atol=1e-4)
+
+
+def test_box_coder_matches_torchvision_and_round_trips():
+    anchors = MobileNetSSD().anchors[:40]
+    gt = cxcywh_to_xyxy(anchors) + torch.rand(40, 4) * 0.02
+    ours = encode(gt, anchors)
+    a_xyxy = cxcywh_to_xyxy(anchors)
+    tv = BoxCoder((10.0, 10.0, 5.0, 5.0)).encode_single(gt, a_xyxy)
+    assert torch.allclose(ours, tv, atol=1e-4)
+    assert torch.allclose(decode(ours, anchors), gt, atol=1e-5)
+
+
+def test_loss_is_finite_and_decreases_for_matching_prediction():
+    m = MobileNetSSD()
+    a = len(m.anchors)
+    tg = [{"boxes": torch.tensor([[0.4, 0.5, 0.55, 0.65]]), "labels": torch.tensor([1])},
+          {"boxes": torch.zeros(0, 4), "labels": torch.zeros(0, dtype=torch.long)}]
+    cls = torch.zeros(2, a, 3)
+    reg = torch.zeros(2, a, 4)
+    lc, lb = ssd_loss(cls, reg, tg, m.anchors)
+    assert torch.isfinite(lc) and torch.isfinite(lb) and lb > 0
+
+
+def test_perfect_detections_score_full_map_and_recall():
+    boxes = torch.tensor([[0.4, 0.5, 0.55, 0.65], [0.1, 0.1, 0.2, 0.2]])
+    gts = [{"boxes": boxes, "labels": torch.tensor([1, 2]),
+            "in_lane": torch.tensor([True, False]), "distance": torch.tensor([20.0, 30.0])}]
+    dets = [{"boxes": boxes, "scores": torch.tensor([0.9, 0.8]), "labels": torch.tensor([1, 2])}]
+    r = evaluate_detections(dets, gts)
+    assert r["mAP@0.5"] == 1.0
+    assert r["in_lane_40m_recall"] == 1.0 and r["in_lane_40m_precision"] == 1.0

@@ -1,0 +1,120 @@
+"""A few training steps, export, metadata, fixtures and torch-vs-ONNX parity (the CI smoke test)."""
+import json
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from dualdrive_training import train_detector, train_steering
+from dualdrive_training.detector import MobileNetSSD
+from dualdrive_training.export import onnxruntime_outputs, read_metadata
+from dualdrive_training.make_test_models import main as make_test_models
+
+STEERING_KEYS = {"dualdrive.task", "dualdrive.model_name", "dualdrive.input_layout",
+                 "dualdrive.input_shape", "dualdrive.input_color", "dualdrive.input_resize",
+                 "dualdrive.input_mean", "dualdrive.input_std", "dualdrive.dataset_sha256",
+                 "dualdrive.test_metrics"}
+DETECTOR_KEYS = STEERING_KEYS | {"dualdrive.classes", "dualdrive.anchors",
+                                 "dualdrive.box_coder_weights", "dualdrive.score_activation"}
+
+
+def _check_onnx(path, name, outputs):
+    proto = onnx.load(str(path))
+    onnx.checker.check_model(proto)
+    assert proto.opset_import[0].version >= 13
+    (inp,) = proto.graph.input
+    assert inp.name == "input"
+    assert [d.dim_value for d in inp.type.tensor_type.shape.dim] == [1, 1, 120, 160]
+    assert [o.name for o in proto.graph.output] == list(outputs)
+    meta = read_metadata(path)
+    assert meta["dualdrive.model_name"] == name
+    assert meta["dualdrive.input_layout"] == "NCHW"
+    assert meta["dualdrive.input_shape"] == "1,1,120,160"
+    json.loads(meta["dualdrive.test_metrics"])
+    return meta
+
+
+def _parity(models_dir, name, outputs):
+    fx = models_dir / "fixtures"
+    x = torch.from_numpy(np.fromfile(fx / f"{name}.input.f32", "<f4").reshape(1, 1, 120, 160))
+    got = onnxruntime_outputs(models_dir / f"{name}.onnx", x)
+    if got is None:
+        pytest.skip("onnxruntime not installed (the Rust golden test checks parity with tract)")
+    for o, g in zip(outputs, got):
+        ref = np.fromfile(fx / f"{name}.{o}.f32", "<f4")
+        assert ref.size == g.size
+        assert np.abs(ref - g.ravel()).max() < 1e-4
+
+
+@pytest.mark.parametrize("model", ["pilotnet", "pilotnet_modified"])
+def test_train_steering_few_steps_export_and_resume(tiny_dataset, tmp_path, model):
+    out = tmp_path / "run"
+    models = tmp_path / "models"
+    argv = ["--data", str(tiny_dataset), "--model", model, "--out", str(out), "--epochs", "2",
+            "--batch-size", "32", "--max-steps-per-epoch", "2", "--no-progress",
+            "--export-dir", str(models)]
+    assert train_steering.main(argv) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["epochs_run"] == 2 and np.isfinite(m["test"]["mse"])
+    assert len(m["test"]["per_condition"]) >= 1
+    assert (out / "curves.png").stat().st_size > 0
+    assert len((out / "log.csv").read_text().splitlines()) == 3
+    meta = _check_onnx(models / f"{model}.onnx", model, ["steering"])
+    assert STEERING_KEYS <= set(meta)
+    assert meta["dualdrive.task"] == "steering"
+    assert json.loads(meta["dualdrive.test_metrics"])["mse"] == pytest.approx(m["test"]["mse"])
+    _parity(models, model, ["steering"])
+    # resume: one more epoch continues the log
+    assert train_steering.main(argv[:7] + ["3"] + argv[8:] + ["--resume"]) == 0
+    assert len((out / "log.csv").read_text().splitlines()) == 4
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tiny_dataset, tmp_path, capsys):
+    rc = train_steering.main(["--data", str(tiny_dataset), "--model", "pilotnet", "--out",
+                              str(tmp_path / "nothing"), "--resume", "--no-progress"])
+    assert rc == 2
+    assert "checkpoint does not exist" in capsys.readouterr().err
+
+
+def test_train_detector_few_steps_and_export(tiny_dataset, tmp_path):
+    out = tmp_path / "det"
+    models = tmp_path / "models"
+    argv = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch-size", "16",
+            "--max-steps-per-epoch", "2", "--no-progress", "--export-dir", str(models)]
+    assert train_detector.main(argv) == 0
+    meta = _check_onnx(models / "detector.onnx", "detector", ["cls_logits", "bbox_regression"])
+    assert DETECTOR_KEYS <= set(meta)
+    assert meta["dualdrive.classes"] == "background,car,truck"
+    assert meta["dualdrive.box_coder_weights"] == "10,10,5,5"
+    assert meta["dualdrive.score_activation"] == "softmax"
+    spec = json.loads(meta["dualdrive.anchors"])
+    assert set(spec) == {"feature_maps", "scales", "aspect_ratios", "clip"}
+    anchors = np.fromfile(models / "fixtures" / "detector.anchors.f32", "<f4").reshape(-1, 4)
+    assert anchors.shape[0] == sum(h * w * (2 + 2 * len(ar)) for (h, w), ar in
+                                   zip(spec["feature_maps"], spec["aspect_ratios"]))
+    _parity(models, "detector", ["cls_logits", "bbox_regression"])
+    # --init from our own checkpoint loads every tensor
+    loaded, skipped = train_detector.init_from(MobileNetSSD(), out / "best.pt")
+    assert loaded > 0 and skipped == 0
+
+
+def test_make_test_models_writes_all_three(tmp_path):
+    assert make_test_models(["--models-dir", str(tmp_path)]) == 0
+    for name in ("pilotnet", "pilotnet_modified"):
+        _check_onnx(tmp_path / f"{name}.onnx", name, ["steering"])
+        _parity(tmp_path, name, ["steering"])
+    _check_onnx(tmp_path / "detector.onnx", "detector", ["cls_logits", "bbox_regression"])
+    _parity(tmp_path, "detector", ["cls_logits", "bbox_regression"])
+    man = json.loads((tmp_path / "fixtures" / "manifest.json").read_text())
+    assert set(man) == {"pilotnet", "pilotnet_modified", "detector"}
+    assert (tmp_path / "fixtures" / "README.md").is_file()
+
+
+def test_feature_maps_png(tiny_dataset, tmp_path):
+    from dualdrive_training.featuremaps import main as fm
+
+    out = tmp_path / "fm.png"
+    assert fm(["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--out", str(out),
+               "--maps", "4"]) == 0
+    assert out.stat().st_size > 1000
