@@ -471,7 +471,10 @@ impl Arbiter {
         // Drop pulses too short to register.
         let period = self.cfg.control_period_ns as f64;
         for k in 0..5 {
-            if d.duty[k] > 0.0 && d.duty[k] < 1.0 && (d.duty[k] as f64 * period) < self.cfg.min_pulse_ns as f64 {
+            if d.duty[k] > 0.0
+                && d.duty[k] < 1.0
+                && (d.duty[k] as f64 * period) < self.cfg.min_pulse_ns as f64
+            {
                 d.duty[k] = 0.0;
             }
         }
@@ -585,18 +588,26 @@ mod tests {
         let mut a = fresh(t0, 0.1, 0.0);
         assert_eq!(a.status().mode, ActuatorMode::Normal);
         a.decide(t0); // drove
-        // Brake silent past the deadline, steering and frames fresh → degraded.
+                      // Brake silent past the deadline, steering and frames fresh → degraded.
         let t1 = t0 + 160 * MS;
         a.on_frame(2, f32::NAN, t1);
         a.on_steer(steer(2, 0.1), t1);
         let prev = a.update(t1).expect("a transition");
         assert_eq!(prev.mode, ActuatorMode::Normal);
         assert_eq!(a.status().mode, ActuatorMode::Degraded);
-        assert!(a.status().reason.contains("brake-proc"), "{}", a.status().reason);
+        assert!(
+            a.status().reason.contains("brake-proc"),
+            "{}",
+            a.status().reason
+        );
         let d = a.decide(t1);
         assert!(d.duty[D] > 0.0, "degraded keeps steering");
         assert!(d.duty[W] <= a.config().degraded_throttle + 1e-6);
-        assert_eq!(d.frame_seq, Some(2), "degraded answers the steering's frame");
+        assert_eq!(
+            d.frame_seq,
+            Some(2),
+            "degraded answers the steering's frame"
+        );
         // Brake back → normal.
         a.on_brake(brake(2, 0.0), t1 + MS);
         a.update(t1 + MS).expect("back to normal");
@@ -642,7 +653,11 @@ mod tests {
         let t2 = t1 + 400 * MS;
         a.update(t2);
         assert_eq!(a.status().mode, ActuatorMode::Failsafe);
-        assert!(a.status().reason.contains("frames"), "{}", a.status().reason);
+        assert!(
+            a.status().reason.contains("frames"),
+            "{}",
+            a.status().reason
+        );
     }
 
     #[test]
@@ -660,14 +675,27 @@ mod tests {
         a.on_steer(invalid, t1);
         a.update(t1);
         assert_eq!(a.status().mode, ActuatorMode::Normal);
-        assert!((a.decide(t1).steer - 0.4).abs() < 1e-6, "the last valid angle");
+        assert!(
+            (a.decide(t1).steer - 0.4).abs() < 1e-6,
+            "the last valid angle"
+        );
         let t2 = t0 + 200 * MS;
         a.on_frame(3, f32::NAN, t2);
         a.on_brake(brake(3, 0.0), t2);
-        a.on_steer(SteerInput { frame_seq: 3, ..invalid }, t2);
+        a.on_steer(
+            SteerInput {
+                frame_seq: 3,
+                ..invalid
+            },
+            t2,
+        );
         a.update(t2);
         assert_eq!(a.status().mode, ActuatorMode::Failsafe);
-        assert!(a.status().reason.contains("no valid"), "{}", a.status().reason);
+        assert!(
+            a.status().reason.contains("no valid"),
+            "{}",
+            a.status().reason
+        );
     }
 
     #[test]

@@ -8,7 +8,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use actuator::arbiter::{is_valid, Arbiter, ArbiterConfig, BrakeInput, Decision, SteerInput};
-use actuator::output::{duty_names, KeyOutput, LogOutput, OutputError, ReleaseGuard, SimOutput, Tee};
+use actuator::output::{
+    duty_names, KeyOutput, LogOutput, OutputError, ReleaseGuard, SimOutput, Tee,
+};
 use anyhow::{anyhow, Context, Result};
 use clap::{Parser, ValueEnum};
 use iceoryx2::prelude::*;
@@ -180,8 +182,28 @@ struct Counters {
     answered: u64,
     mode_changes: u64,
     mode_ns: [u64; 3],
-    /// Frame capture → key decision for every answered frame, in µs.
+    /// Frame capture → key decision for every answered frame (both commands in), in µs.
     latency_us: Vec<u32>,
+    /// Frame capture → the key decision made on each steering / brake command's arrival, in µs.
+    latency_steer_us: Vec<u32>,
+    latency_brake_us: Vec<u32>,
+}
+
+fn push_latency(v: &mut Vec<u32>, now: u64, capture: u64) {
+    if v.len() < 4_000_000 && capture > 0 {
+        v.push((now.saturating_sub(capture) / 1000).min(u32::MAX as u64) as u32);
+    }
+}
+
+fn latency_json(v: &[u32]) -> serde_json::Value {
+    let mut lat = v.to_vec();
+    lat.sort_unstable();
+    json!({
+        "count": lat.len(),
+        "p50": percentile(&lat, 0.50),
+        "p99": percentile(&lat, 0.99),
+        "max": lat.last(),
+    })
 }
 
 fn percentile(sorted: &[u32], p: f64) -> Option<u32> {
@@ -194,8 +216,6 @@ fn percentile(sorted: &[u32], p: f64) -> Option<u32> {
 
 impl Counters {
     fn summary(&self) -> serde_json::Value {
-        let mut lat = self.latency_us.clone();
-        lat.sort_unstable();
         let s = |ns: u64| ns as f64 / 1e9;
         json!({
             "frames_seen": self.frames_seen,
@@ -211,12 +231,9 @@ impl Counters {
             "seconds_normal": s(self.mode_ns[0]),
             "seconds_degraded": s(self.mode_ns[1]),
             "seconds_failsafe": s(self.mode_ns[2]),
-            "latency_capture_to_key_us": {
-                "count": lat.len(),
-                "p50": percentile(&lat, 0.50),
-                "p99": percentile(&lat, 0.99),
-                "max": lat.last(),
-            },
+            "latency_capture_to_key_us": latency_json(&self.latency_us),
+            "latency_capture_to_steer_key_us": latency_json(&self.latency_steer_us),
+            "latency_capture_to_brake_key_us": latency_json(&self.latency_brake_us),
         })
     }
 }
@@ -233,7 +250,12 @@ fn waitset_err(e: impl std::fmt::Debug) -> anyhow::Error {
     anyhow!("iceoryx2 WaitSet: {e:?}")
 }
 
-fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::IpcNode) -> Result<Counters> {
+fn run(
+    cli: &Cli,
+    stop: &AtomicBool,
+    guard: &mut ReleaseGuard,
+    node: &schemas::IpcNode,
+) -> Result<Counters> {
     let cfg = cli.arbiter_config()?;
     let period = cfg.control_period_ns;
     let frames_in = schemas::frames(node)?.subscriber()?;
@@ -245,9 +267,15 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
         .create::<schemas::Ipc>()
         .map_err(waitset_err)?;
     let _guards = [
-        waitset.attach_notification(frames_in.listener()).map_err(waitset_err)?,
-        waitset.attach_notification(steer_in.listener()).map_err(waitset_err)?,
-        waitset.attach_notification(brake_in.listener()).map_err(waitset_err)?,
+        waitset
+            .attach_notification(frames_in.listener())
+            .map_err(waitset_err)?,
+        waitset
+            .attach_notification(steer_in.listener())
+            .map_err(waitset_err)?,
+        waitset
+            .attach_notification(brake_in.listener())
+            .map_err(waitset_err)?,
     ];
 
     let start = schemas::monotonic_ns();
@@ -297,14 +325,22 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
 
         let now = schemas::monotonic_ns();
         let mut inputs = false;
+        let mut steer_capture = None;
+        let mut brake_capture = None;
         frames_in.clear_wakeups();
         while let Some(frame) = frames_in.receive()? {
             counters.frames_seen += 1;
             match last_frame {
-                Some(prev) if frame.seq > prev + 1 => counters.frames_missed += frame.seq - prev - 1,
+                Some(prev) if frame.seq > prev + 1 => {
+                    counters.frames_missed += frame.seq - prev - 1
+                }
                 Some(prev) if frame.seq <= prev => {
                     counters.frame_restarts += 1;
-                    tracing::info!(seq = frame.seq, prev, "frame numbers restarted (frame-server restarted)");
+                    tracing::info!(
+                        seq = frame.seq,
+                        prev,
+                        "frame numbers restarted (frame-server restarted)"
+                    );
                 }
                 _ => {}
             }
@@ -315,16 +351,26 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
         steer_in.clear_wakeups();
         while let Some(cmd) = steer_in.receive()? {
             if cmd.version != schemas::SCHEMA_VERSION {
-                tracing::warn!(version = cmd.version, "steering command of another schema version dropped");
+                tracing::warn!(
+                    version = cmd.version,
+                    "steering command of another schema version dropped"
+                );
                 continue;
             }
             counters.steer_commands += 1;
             let valid = is_valid(cmd.status);
             if !valid {
                 counters.steer_invalid += 1;
+            } else {
+                steer_capture = Some(cmd.frame_capture_ns);
             }
             arb.on_steer(
-                SteerInput { frame_seq: cmd.frame_seq, frame_capture_ns: cmd.frame_capture_ns, angle: cmd.angle, valid },
+                SteerInput {
+                    frame_seq: cmd.frame_seq,
+                    frame_capture_ns: cmd.frame_capture_ns,
+                    angle: cmd.angle,
+                    valid,
+                },
                 now,
             );
             inputs = true;
@@ -332,16 +378,26 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
         brake_in.clear_wakeups();
         while let Some(cmd) = brake_in.receive()? {
             if cmd.version != schemas::SCHEMA_VERSION {
-                tracing::warn!(version = cmd.version, "brake command of another schema version dropped");
+                tracing::warn!(
+                    version = cmd.version,
+                    "brake command of another schema version dropped"
+                );
                 continue;
             }
             counters.brake_commands += 1;
             let valid = is_valid(cmd.status);
             if !valid {
                 counters.brake_invalid += 1;
+            } else {
+                brake_capture = Some(cmd.frame_capture_ns);
             }
             arb.on_brake(
-                BrakeInput { frame_seq: cmd.frame_seq, frame_capture_ns: cmd.frame_capture_ns, brake: cmd.brake, valid },
+                BrakeInput {
+                    frame_seq: cmd.frame_seq,
+                    frame_capture_ns: cmd.frame_capture_ns,
+                    brake: cmd.brake,
+                    valid,
+                },
                 now,
             );
             inputs = true;
@@ -356,15 +412,26 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
             mode_since = now;
             match next.mode {
                 ActuatorMode::Normal => tracing::info!("mode {} → normal", prev.mode.name()),
-                _ => tracing::warn!("mode {} → {}: {}", prev.mode.name(), next.mode.name(), next.reason),
+                _ => tracing::warn!(
+                    "mode {} → {}: {}",
+                    prev.mode.name(),
+                    next.mode.name(),
+                    next.reason
+                ),
             }
-            guard.output().mode_change(now, prev.mode, next.mode, &next.reason)?;
+            guard
+                .output()
+                .mode_change(now, prev.mode, next.mode, &next.reason)?;
             publish = true;
         }
         // Control period.
         if now >= period_start + period {
             let behind = now - (period_start + period);
-            period_start = if behind > period { now } else { period_start + period };
+            period_start = if behind > period {
+                now
+            } else {
+                period_start + period
+            };
             publish = true;
         }
         let seq = arb.decision_seq();
@@ -380,17 +447,24 @@ fn run(cli: &Cli, stop: &AtomicBool, guard: &mut ReleaseGuard, node: &schemas::I
             last_answer = seq;
             counters.answered += 1;
             if let Some(capture) = arb.decision_capture_ns() {
-                if counters.latency_us.len() < 4_000_000 {
-                    counters.latency_us.push((now.saturating_sub(capture) / 1000).min(u32::MAX as u64) as u32);
-                }
+                push_latency(&mut counters.latency_us, now, capture);
             }
         }
-        if answer || publish {
+        if let Some(capture) = steer_capture {
+            push_latency(&mut counters.latency_steer_us, now, capture);
+        }
+        if let Some(capture) = brake_capture {
+            push_latency(&mut counters.latency_brake_us, now, capture);
+        }
+        // A new decision goes out on every input (fresh keys for a realtime world), every period
+        // and every answered frame (the lockstep handshake: frame_seq only grows when both
+        // commands for a frame are in).
+        if answer || publish || inputs {
             counters.decisions += 1;
             guard.output().decision(now, &decision, held)?;
             tracing::trace!(seq = ?decision.frame_seq, keys = %duty_names(&decision.duty), "decision");
         }
-        if answer || publish || keys_changed || now.saturating_sub(last_state_ns) >= period {
+        if answer || publish || inputs || keys_changed || now.saturating_sub(last_state_ns) >= period {
             last_state_ns = now;
             let mut state = ActuatorState::new();
             state.mode = arb.status().mode;
@@ -461,7 +535,9 @@ fn start(cli: &Cli) -> Result<()> {
     match result {
         Ok(counters) => {
             let summary = counters.summary();
-            guard.output().note(schemas::monotonic_ns(), "exit", summary.clone());
+            guard
+                .output()
+                .note(schemas::monotonic_ns(), "exit", summary.clone());
             tracing::info!(%summary, "actuator stopped ({why}); every key released");
             if let Some(path) = &cli.summary {
                 let text = serde_json::to_string_pretty(&summary)?;

@@ -335,7 +335,10 @@ mod tests {
     struct Shared(Arc<Mutex<Vec<u8>>>);
     impl Write for Shared {
         fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-            self.0.lock().map_err(|_| std::io::Error::other("poisoned"))?.extend_from_slice(buf);
+            self.0
+                .lock()
+                .map_err(|_| std::io::Error::other("poisoned"))?
+                .extend_from_slice(buf);
             Ok(buf.len())
         }
         fn flush(&mut self) -> std::io::Result<()> {
@@ -363,7 +366,12 @@ mod tests {
         let keys: Vec<(String, bool)> = lines
             .iter()
             .filter(|l| l["event"] == "key")
-            .map(|l| (l["key"].as_str().unwrap_or("").to_string(), l["down"] == true))
+            .map(|l| {
+                (
+                    l["key"].as_str().unwrap_or("").to_string(),
+                    l["down"] == true,
+                )
+            })
             .collect();
         assert_eq!(
             keys,
@@ -374,7 +382,10 @@ mod tests {
                 ("W".to_string(), false)
             ]
         );
-        assert_eq!(lines.last().map(|l| l["event"].clone()), Some(json!("release_all")));
+        assert_eq!(
+            lines.last().map(|l| l["event"].clone()),
+            Some(json!("release_all"))
+        );
     }
 
     #[test]
@@ -407,6 +418,9 @@ mod tests {
             guard.set_keys(1, keys::SPACE).expect("set");
         }
         let lines = buf.lines();
-        assert_eq!(lines.last().map(|l| l["event"].clone()), Some(json!("release_all")));
+        assert_eq!(
+            lines.last().map(|l| l["event"].clone()),
+            Some(json!("release_all"))
+        );
     }
 }

@@ -194,8 +194,15 @@ mod tests {
     }
 
     fn decider(mode: BrakeMode) -> Decider {
-        let config = DecisionConfig { mode, ..DecisionConfig::default() };
-        Decider::new(config, LaneRegion::default(), Tracker::new(TrackConfig::default()))
+        let config = DecisionConfig {
+            mode,
+            ..DecisionConfig::default()
+        };
+        Decider::new(
+            config,
+            LaneRegion::default(),
+            Tracker::new(TrackConfig::default()),
+        )
     }
 
     #[test]
@@ -233,7 +240,10 @@ mod tests {
         beside.bbox.x1 -= 0.45;
         beside.bbox.x2 -= 0.45;
         let decision = d.decide(&[beside], &cam, 0.2, 15.0);
-        assert_eq!((decision.brake, decision.in_lane, decision.detections), (0.0, 0, 1));
+        assert_eq!(
+            (decision.brake, decision.in_lane, decision.detections),
+            (0.0, 0, 1)
+        );
     }
 
     #[test]
@@ -258,7 +268,10 @@ mod tests {
 
         // Stopped: the same 13.75 m needs no braking.
         let mut d = decider(BrakeMode::Geometric);
-        assert_eq!(d.decide(&[car_at(&cam, 13.75, 0.7)], &cam, 0.0, 0.0).brake, 0.0);
+        assert_eq!(
+            d.decide(&[car_at(&cam, 13.75, 0.7)], &cam, 0.0, 0.0).brake,
+            0.0
+        );
     }
 
     #[test]
@@ -295,7 +308,12 @@ mod tests {
     fn the_nearest_of_several_decides() {
         let cam = camera();
         let mut d = decider(BrakeMode::Geometric);
-        let decision = d.decide(&[car_at(&cam, 30.0, 0.95), car_at(&cam, 7.0, 0.6)], &cam, 0.0, 10.0);
+        let decision = d.decide(
+            &[car_at(&cam, 30.0, 0.95), car_at(&cam, 7.0, 0.6)],
+            &cam,
+            0.0,
+            10.0,
+        );
         assert_eq!(decision.in_lane, 2);
         assert!((decision.distance_m - 7.0).abs() < 0.3);
         assert_eq!(decision.confidence, 0.6);

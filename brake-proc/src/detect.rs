@@ -233,7 +233,10 @@ impl Postprocessor {
         if cls_logits.len() != a * c || bbox_regression.len() != a * 4 {
             return;
         }
-        for (logits, scores) in cls_logits.chunks_exact(c).zip(self.scores.chunks_exact_mut(c)) {
+        for (logits, scores) in cls_logits
+            .chunks_exact(c)
+            .zip(self.scores.chunks_exact_mut(c))
+        {
             softmax(logits, scores);
         }
         for class in 1..c {
@@ -286,7 +289,9 @@ mod tests {
 
     #[test]
     fn anchors_follow_default_box_generator_order_and_sizes() {
-        let s = spec(r#"{"feature_maps": [[2, 3], [1, 1]], "scales": [0.2, 0.5, 0.8], "aspect_ratios": [[2], []], "clip": true}"#);
+        let s = spec(
+            r#"{"feature_maps": [[2, 3], [1, 1]], "scales": [0.2, 0.5, 0.8], "aspect_ratios": [[2], []], "clip": true}"#,
+        );
         let anchors = generate_anchors(&s);
         assert_eq!(anchors.len(), 2 * 3 * 4 + 2);
         // First location of map 0: centre (0.5/3, 0.5/2); pairs s, sqrt(s s'), (s√2, s/√2), (s/√2, s√2).
@@ -298,8 +303,12 @@ mod tests {
         let sp = (0.2f64 * 0.5).sqrt() as f32;
         assert!((a[1].w - sp).abs() < 1e-7 && (a[1].h - sp).abs() < 1e-7);
         let r = 2f64.sqrt();
-        assert!((a[2].w - (0.2 * r) as f32).abs() < 1e-7 && (a[2].h - (0.2 / r) as f32).abs() < 1e-7);
-        assert!((a[3].w - (0.2 / r) as f32).abs() < 1e-7 && (a[3].h - (0.2 * r) as f32).abs() < 1e-7);
+        assert!(
+            (a[2].w - (0.2 * r) as f32).abs() < 1e-7 && (a[2].h - (0.2 / r) as f32).abs() < 1e-7
+        );
+        assert!(
+            (a[3].w - (0.2 / r) as f32).abs() < 1e-7 && (a[3].h - (0.2 * r) as f32).abs() < 1e-7
+        );
         // Row-major: the second location is the next column.
         assert!((anchors[4].cx - 1.5 / 3.0).abs() < 1e-7 && (anchors[4].cy - 0.25).abs() < 1e-7);
         // Second row starts at location 3.
@@ -312,15 +321,26 @@ mod tests {
 
     #[test]
     fn clip_limits_anchor_sizes() {
-        let clipped = spec(r#"{"feature_maps": [[1, 1]], "scales": [0.9, 1.0], "aspect_ratios": [[3]], "clip": true}"#);
-        let free = spec(r#"{"feature_maps": [[1, 1]], "scales": [0.9, 1.0], "aspect_ratios": [[3]], "clip": false}"#);
-        assert!(generate_anchors(&clipped).iter().all(|a| a.w <= 1.0 && a.h <= 1.0));
+        let clipped = spec(
+            r#"{"feature_maps": [[1, 1]], "scales": [0.9, 1.0], "aspect_ratios": [[3]], "clip": true}"#,
+        );
+        let free = spec(
+            r#"{"feature_maps": [[1, 1]], "scales": [0.9, 1.0], "aspect_ratios": [[3]], "clip": false}"#,
+        );
+        assert!(generate_anchors(&clipped)
+            .iter()
+            .all(|a| a.w <= 1.0 && a.h <= 1.0));
         assert!(generate_anchors(&free).iter().any(|a| a.w > 1.0));
     }
 
     #[test]
     fn decoding_zero_regression_gives_the_anchor() {
-        let anchor = Anchor { cx: 0.5, cy: 0.4, w: 0.2, h: 0.1 };
+        let anchor = Anchor {
+            cx: 0.5,
+            cy: 0.4,
+            w: 0.2,
+            h: 0.1,
+        };
         let b = decode_box(&anchor, &[0.0; 4], &[10.0, 10.0, 5.0, 5.0]);
         assert!((b.x1 - 0.4).abs() < 1e-6 && (b.x2 - 0.6).abs() < 1e-6);
         assert!((b.y1 - 0.35).abs() < 1e-6 && (b.y2 - 0.45).abs() < 1e-6);
@@ -328,7 +348,12 @@ mod tests {
 
     #[test]
     fn decoding_applies_weights_and_clamps() {
-        let anchor = Anchor { cx: 0.5, cy: 0.5, w: 0.2, h: 0.2 };
+        let anchor = Anchor {
+            cx: 0.5,
+            cy: 0.5,
+            w: 0.2,
+            h: 0.2,
+        };
         let weights = [10.0, 10.0, 5.0, 5.0];
         // dx = 1/10 of the width to the right, dw = ln 2 → twice as wide.
         let b = decode_box(&anchor, &[1.0, 0.0, 5.0 * 2f32.ln(), 0.0], &weights);
@@ -352,12 +377,25 @@ mod tests {
     }
 
     fn det(class: usize, score: f32, x1: f32, x2: f32) -> Detection {
-        Detection { class, score, bbox: BoxF { x1, y1: 0.0, x2, y2: 1.0 } }
+        Detection {
+            class,
+            score,
+            bbox: BoxF {
+                x1,
+                y1: 0.0,
+                x2,
+                y2: 1.0,
+            },
+        }
     }
 
     #[test]
     fn nms_keeps_the_best_of_overlapping_boxes() {
-        let mut d = vec![det(1, 0.6, 0.0, 0.5), det(1, 0.9, 0.05, 0.55), det(1, 0.8, 0.6, 0.9)];
+        let mut d = vec![
+            det(1, 0.6, 0.0, 0.5),
+            det(1, 0.9, 0.05, 0.55),
+            det(1, 0.8, 0.6, 0.9),
+        ];
         nms(&mut d, 0.45);
         let scores: Vec<f32> = d.iter().map(|x| x.score).collect();
         assert_eq!(scores, vec![0.9, 0.8]);
@@ -369,21 +407,59 @@ mod tests {
 
     #[test]
     fn iou_of_known_boxes() {
-        let a = BoxF { x1: 0.0, y1: 0.0, x2: 2.0, y2: 2.0 };
-        let b = BoxF { x1: 1.0, y1: 1.0, x2: 3.0, y2: 3.0 };
+        let a = BoxF {
+            x1: 0.0,
+            y1: 0.0,
+            x2: 2.0,
+            y2: 2.0,
+        };
+        let b = BoxF {
+            x1: 1.0,
+            y1: 1.0,
+            x2: 3.0,
+            y2: 3.0,
+        };
         assert!((a.iou(&b) - 1.0 / 7.0).abs() < 1e-6);
-        assert_eq!(a.iou(&BoxF { x1: 5.0, y1: 5.0, x2: 6.0, y2: 6.0 }), 0.0);
+        assert_eq!(
+            a.iou(&BoxF {
+                x1: 5.0,
+                y1: 5.0,
+                x2: 6.0,
+                y2: 6.0
+            }),
+            0.0
+        );
     }
 
     #[test]
     fn postprocessing_is_per_class_and_skips_unkept_classes() {
         // 3 anchors, classes background, car, person.
         let anchors = vec![
-            Anchor { cx: 0.3, cy: 0.5, w: 0.2, h: 0.2 },
-            Anchor { cx: 0.31, cy: 0.5, w: 0.2, h: 0.2 },
-            Anchor { cx: 0.7, cy: 0.5, w: 0.2, h: 0.2 },
+            Anchor {
+                cx: 0.3,
+                cy: 0.5,
+                w: 0.2,
+                h: 0.2,
+            },
+            Anchor {
+                cx: 0.31,
+                cy: 0.5,
+                w: 0.2,
+                h: 0.2,
+            },
+            Anchor {
+                cx: 0.7,
+                cy: 0.5,
+                w: 0.2,
+                h: 0.2,
+            },
         ];
-        let mut post = Postprocessor::new(anchors, [10.0, 10.0, 5.0, 5.0], vec![false, true, false], PostConfig::default());
+        let mut post = Postprocessor::new(
+            anchors,
+            [10.0, 10.0, 5.0, 5.0],
+            vec![false, true, false],
+            PostConfig::default(),
+        );
         let cls = [
             0.0, 3.0, 0.0, // car, strong
             0.0, 2.5, 0.0, // car, overlaps the first: suppressed

@@ -60,9 +60,16 @@ impl Camera {
 
     /// Whether the values can give distances (positive focal lengths and height, finite).
     pub fn is_usable(&self) -> bool {
-        [self.fx, self.fy, self.cx, self.cy, self.height_m, self.pitch_rad]
-            .iter()
-            .all(|v| v.is_finite())
+        [
+            self.fx,
+            self.fy,
+            self.cx,
+            self.cy,
+            self.height_m,
+            self.pitch_rad,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
             && self.fx > 0.0
             && self.fy > 0.0
             && self.height_m > 0.0
@@ -199,7 +206,10 @@ mod tests {
             for forward in [3.0f32, 8.0, 20.0, 45.0] {
                 let (u, v) = cam.project_ground(forward, 0.7).expect("in front");
                 let back = cam.ground_distance(v).expect("below horizon");
-                assert!((back - forward).abs() < 1e-3 * forward, "pitch {pitch}: {forward} → {back}");
+                assert!(
+                    (back - forward).abs() < 1e-3 * forward,
+                    "pitch {pitch}: {forward} → {back}"
+                );
                 assert!(u > cam.cx);
             }
         }
@@ -259,11 +269,21 @@ mod tests {
         let e = estimate_distance(&cam, &b, &config).unwrap();
         assert_eq!(e.rule, EstimateRule::GroundOnly);
         // A box entirely above the horizon: width only.
-        let b = BoxF { x1: 0.45, y1: 0.2, x2: 0.55, y2: 0.3 };
+        let b = BoxF {
+            x1: 0.45,
+            y1: 0.2,
+            x2: 0.55,
+            y2: 0.3,
+        };
         let e = estimate_distance(&camera(0.0), &b, &config).unwrap();
         assert_eq!(e.rule, EstimateRule::WidthOnly);
         // Bottom cut by the image edge: the smaller.
-        let b = BoxF { x1: 0.2, y1: 0.5, x2: 0.8, y2: 1.0 };
+        let b = BoxF {
+            x1: 0.2,
+            y1: 0.5,
+            x2: 0.8,
+            y2: 1.0,
+        };
         let e = estimate_distance(&cam, &b, &config).unwrap();
         assert_eq!(e.rule, EstimateRule::BottomCut);
         assert_eq!(e.distance_m, e.ground_m.unwrap().min(e.width_m.unwrap()));

@@ -112,16 +112,36 @@ mod tests {
     fn bottom_centre_decides() {
         let lane = LaneRegion::default();
         // A car straight ahead near the bottom.
-        let ahead = BoxF { x1: 0.35, y1: 0.6, x2: 0.65, y2: 0.9 };
+        let ahead = BoxF {
+            x1: 0.35,
+            y1: 0.6,
+            x2: 0.65,
+            y2: 0.9,
+        };
         assert!(lane.contains_box(&ahead));
         // A car in the next lane: same row, centre far left.
-        let left = BoxF { x1: 0.0, y1: 0.6, x2: 0.2, y2: 0.9 };
+        let left = BoxF {
+            x1: 0.0,
+            y1: 0.6,
+            x2: 0.2,
+            y2: 0.9,
+        };
         assert!(!lane.contains_box(&left));
         // Overlapping the lane but with its bottom-centre outside.
-        let straddling = BoxF { x1: 0.0, y1: 0.6, x2: 0.3, y2: 0.7 };
+        let straddling = BoxF {
+            x1: 0.0,
+            y1: 0.6,
+            x2: 0.3,
+            y2: 0.7,
+        };
         assert!(!lane.contains_box(&straddling));
         // Above the lane's top (in the sky).
-        let high = BoxF { x1: 0.45, y1: 0.1, x2: 0.55, y2: 0.3 };
+        let high = BoxF {
+            x1: 0.45,
+            y1: 0.1,
+            x2: 0.55,
+            y2: 0.3,
+        };
         assert!(!lane.contains_box(&high));
     }
 
@@ -136,11 +156,21 @@ mod tests {
 
     #[test]
     fn invalid_regions_are_refused() {
-        let bad = LaneRegion { top_y: 0.9, bottom_y: 0.5, ..LaneRegion::default() };
+        let bad = LaneRegion {
+            top_y: 0.9,
+            bottom_y: 0.5,
+            ..LaneRegion::default()
+        };
         assert!(bad.validated().unwrap_err().to_string().contains("top y"));
-        let bad = LaneRegion { bottom_left_x: 0.95, ..LaneRegion::default() };
+        let bad = LaneRegion {
+            bottom_left_x: 0.95,
+            ..LaneRegion::default()
+        };
         assert!(bad.validated().is_err());
-        let bad = LaneRegion { top_right_x: 1.5, ..LaneRegion::default() };
+        let bad = LaneRegion {
+            top_right_x: 1.5,
+            ..LaneRegion::default()
+        };
         assert!(bad.validated().unwrap_err().to_string().contains("1.5"));
         assert!(LaneRegion::default().validated().is_ok());
     }

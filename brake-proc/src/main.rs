@@ -5,6 +5,8 @@
 //! boxes in Rust, keeps in-lane vehicles and decides the brake in the paper's or the geometric
 //! mode. Publishes one `BrakeCommand` per processed frame.
 
+#[cfg(test)]
+use std::path::Path;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -74,7 +76,7 @@ struct Args {
     lane_top_y: f32,
 
     /// Lane region: left,right x of the top edge (normalised).
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.45, 0.55])]
+    #[arg(long, value_delimiter = ',', default_values_t = [0.45, 0.55], allow_negative_numbers = true)]
     lane_top_x: Vec<f32>,
 
     /// Lane region: y of the bottom edge (normalised, 1 = bottom of the image).
@@ -82,7 +84,7 @@ struct Args {
     lane_bottom_y: f32,
 
     /// Lane region: left,right x of the bottom edge (normalised).
-    #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.1, 0.9])]
+    #[arg(long, value_delimiter = ',', default_values_t = [0.1, 0.9], allow_negative_numbers = true)]
     lane_bottom_x: Vec<f32>,
 
     /// Camera height above the road in metres, used when the frame does not carry its camera.
@@ -196,7 +198,6 @@ fn main() -> ExitCode {
     match run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
             eprintln!("brake-proc: error: {e:#}");
             ExitCode::FAILURE
         }
@@ -280,7 +281,10 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
     in_unit("nms-iou", args.nms_iou)?;
     in_unit("paper-threshold", args.paper_threshold)?;
     let positive = |name: &str, v: f32| -> Result<()> {
-        anyhow::ensure!(v.is_finite() && v > 0.0, "--{name} is {v}, expected a positive number");
+        anyhow::ensure!(
+            v.is_finite() && v > 0.0,
+            "--{name} is {v}, expected a positive number"
+        );
         Ok(())
     };
     positive("camera-height-m", args.camera_height_m)?;
@@ -314,6 +318,16 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
         args.headway_full_s,
         args.headway_start_s
     );
+    for (name, xs) in [
+        ("lane-top-x", &args.lane_top_x),
+        ("lane-bottom-x", &args.lane_bottom_x),
+    ] {
+        anyhow::ensure!(
+            xs.len() == 2,
+            "--{name} has {} value(s), expected two: LEFT,RIGHT (e.g. 0.45,0.55)",
+            xs.len()
+        );
+    }
     let lane = LaneRegion {
         top_y: args.lane_top_y,
         top_left_x: args.lane_top_x[0],
@@ -379,6 +393,7 @@ struct Stats {
     braking: u64,
     inference: LatencyWindow,
     post: LatencyWindow,
+    capture_to_start: LatencyWindow,
     capture_to_publish: LatencyWindow,
     total_processed: u64,
     total_skipped: u64,
@@ -394,6 +409,7 @@ impl Stats {
             braking: 0,
             inference: LatencyWindow::new(4096),
             post: LatencyWindow::new(4096),
+            capture_to_start: LatencyWindow::new(4096),
             capture_to_publish: LatencyWindow::new(4096),
             total_processed: 0,
             total_skipped: 0,
@@ -404,6 +420,7 @@ impl Stats {
         let secs = self.window_start.elapsed().as_secs_f64();
         let inf = self.inference.take();
         let post = self.post.take();
+        let start = self.capture_to_start.take();
         let e2e = self.capture_to_publish.take();
         tracing::info!(
             fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
@@ -414,6 +431,7 @@ impl Stats {
             inference_p50_us = inf.p50,
             inference_p99_us = inf.p99,
             post_p50_us = post.p50,
+            capture_to_start_p50_us = start.p50,
             capture_to_publish_p50_us = e2e.p50,
             capture_to_publish_p99_us = e2e.p99,
             total_processed = self.total_processed,
@@ -463,8 +481,8 @@ fn run(args: Args) -> Result<()> {
     );
 
     let mut stats = Stats::new();
-    let mut summary = (args.summary_secs > 0.0)
-        .then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut summary =
+        (args.summary_secs > 0.0).then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
     let mut detections: Vec<Detection> = Vec::with_capacity(256);
     let mut warned = 0u64;
 
@@ -474,61 +492,20 @@ fn run(args: Args) -> Result<()> {
         &running,
         |wake| -> Result<()> {
             if let Wake::Frame { frame, skipped } = wake {
-                let mut command = BrakeCommand {
-                    version: SCHEMA_VERSION,
-                    status: CommandStatus::Invalid,
-                    frame_seq: frame.seq,
-                    frame_capture_ns: frame.capture_ns,
-                    publish_ns: 0,
-                    brake: 0.0,
-                    nearest_distance_m: f32::NAN,
-                    ttc_s: f32::INFINITY,
-                    confidence: 0.0,
-                    detections: 0,
-                    in_lane: 0,
-                    inference_us: 0,
-                    mode: decider.config.mode,
-                    frames_skipped: skipped,
+                let command = process_frame(
+                    frame,
+                    skipped,
+                    &mut detector,
+                    &mut decider,
+                    &args,
                     model_name,
-                };
-                stats.processed += 1;
-                stats.total_processed += 1;
-                stats.skipped += skipped;
-                stats.total_skipped += skipped;
-                match infer(&mut detector, frame, &mut command.inference_us, &mut detections) {
-                    Ok(()) => {
-                        let started = Instant::now();
-                        let camera = frame_camera(frame, &args);
-                        let speed = if frame.ego_speed_mps.is_finite() && frame.ego_speed_mps >= 0.0 {
-                            frame.ego_speed_mps
-                        } else {
-                            args.speed_mps
-                        };
-                        let time_s = frame.world_ns as f64 * 1e-9;
-                        let d = decider.decide(&detections, &camera, time_s, speed);
-                        stats.post.record(elapsed_us(started));
-                        command.status = CommandStatus::Valid;
-                        command.brake = d.brake;
-                        command.nearest_distance_m = d.distance_m;
-                        command.ttc_s = d.ttc_s;
-                        command.confidence = d.confidence;
-                        command.detections = d.detections;
-                        command.in_lane = d.in_lane;
-                        if d.brake > 0.0 {
-                            stats.braking += 1;
-                        }
-                    }
-                    Err(e) => {
-                        stats.invalid += 1;
-                        warned += 1;
-                        if warned <= 5 || warned % 100 == 0 {
-                            tracing::warn!(occurrence = warned, "frame {}: {e:#}: published as invalid", frame.seq);
-                        }
-                    }
-                }
-                stats.inference.record(command.inference_us);
-                command.publish_ns = schemas::monotonic_ns();
-                braking.send(command).context("cannot publish the brake command")?;
+                    &mut stats,
+                    &mut warned,
+                    &mut detections,
+                );
+                braking
+                    .send(command)
+                    .context("cannot publish the brake command")?;
                 let us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
                 stats
                     .capture_to_publish
@@ -543,6 +520,84 @@ fn run(args: Args) -> Result<()> {
     stats.log();
     tracing::info!("brake-proc stopped");
     Ok(())
+}
+
+/// One frame → one command (invalid when the frame or the model output is unusable).
+#[allow(clippy::too_many_arguments)]
+fn process_frame(
+    frame: &Frame,
+    skipped: u64,
+    detector: &mut Detector,
+    decider: &mut Decider,
+    args: &Args,
+    model_name: FixedText<32>,
+    stats: &mut Stats,
+    warned: &mut u64,
+    detections: &mut Vec<Detection>,
+) -> BrakeCommand {
+    let mut command = BrakeCommand {
+        version: SCHEMA_VERSION,
+        status: CommandStatus::Invalid,
+        frame_seq: frame.seq,
+        frame_capture_ns: frame.capture_ns,
+        publish_ns: 0,
+        brake: 0.0,
+        nearest_distance_m: f32::NAN,
+        ttc_s: f32::INFINITY,
+        confidence: 0.0,
+        detections: 0,
+        in_lane: 0,
+        inference_us: 0,
+        mode: decider.config.mode,
+        frames_skipped: skipped,
+        model_name,
+    };
+    let start_us = schemas::monotonic_ns().saturating_sub(frame.capture_ns) / 1000;
+    stats
+        .capture_to_start
+        .record(u32::try_from(start_us).unwrap_or(u32::MAX));
+    stats.processed += 1;
+    stats.total_processed += 1;
+    stats.skipped += skipped;
+    stats.total_skipped += skipped;
+    match infer(detector, frame, &mut command.inference_us, detections) {
+        Ok(()) => {
+            let started = Instant::now();
+            let camera = frame_camera(frame, args);
+            let speed = if frame.ego_speed_mps.is_finite() && frame.ego_speed_mps >= 0.0 {
+                frame.ego_speed_mps
+            } else {
+                args.speed_mps
+            };
+            let time_s = frame.world_ns as f64 * 1e-9;
+            let d = decider.decide(detections, &camera, time_s, speed);
+            stats.post.record(elapsed_us(started));
+            command.status = CommandStatus::Valid;
+            command.brake = d.brake;
+            command.nearest_distance_m = d.distance_m;
+            command.ttc_s = d.ttc_s;
+            command.confidence = d.confidence;
+            command.detections = d.detections;
+            command.in_lane = d.in_lane;
+            if d.brake > 0.0 {
+                stats.braking += 1;
+            }
+        }
+        Err(e) => {
+            stats.invalid += 1;
+            *warned += 1;
+            if inference::process::worth_logging(*warned) {
+                tracing::warn!(
+                    occurrence = *warned,
+                    "frame {}: {e:#}: published as invalid",
+                    frame.seq
+                );
+            }
+        }
+    }
+    stats.inference.record(command.inference_us);
+    command.publish_ns = schemas::monotonic_ns();
+    command
 }
 
 /// Prepares the frame, runs the detector and post-processes; a NaN/inf in the outputs makes the
@@ -572,6 +627,114 @@ mod tests {
     use super::*;
     use clap::CommandFactory;
 
+    /// A synthetic detector with 2 anchors at the image centre (sizes 0.3 and sqrt(0.3 × 0.6)):
+    /// anchor 0 is a confident car whose box bottom-centre (0.5, 0.65) is in the default lane,
+    /// anchor 1 background. `car_logit` sets the car's confidence.
+    fn detector_file(name: &str, car_logit: f32) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("brake-proc-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let anchors = r#"{"feature_maps": [[1, 1]], "scales": [0.3, 0.6], "aspect_ratios": [[]], "clip": true}"#;
+        let meta = inference::synthetic::detector_metadata(12, 16, "background,car,truck", anchors);
+        let cls = [0.0, car_logit, 0.0, 5.0, 0.0, 0.0];
+        let path = dir.join(name);
+        std::fs::write(
+            &path,
+            inference::synthetic::detector_model(&meta, 12, 16, &cls, 3, &[0.0; 8]),
+        )
+        .unwrap();
+        path
+    }
+
+    fn rgb_frame(seq: u64) -> Box<Frame> {
+        // SAFETY: Frame is plain numbers and arrays of them; all-zero is a valid value.
+        let mut frame: Box<Frame> = unsafe { Box::new_zeroed().assume_init() };
+        frame.version = SCHEMA_VERSION;
+        frame.format = schemas::PixelFormat::Rgb8 as u32;
+        frame.width = 320;
+        frame.height = 240;
+        frame.seq = seq;
+        frame.capture_ns = 5;
+        frame.world_ns = seq * 33_333_333;
+        frame.ego_speed_mps = f32::NAN;
+        frame.camera = schemas::CameraIntrinsics::UNKNOWN;
+        frame
+    }
+
+    fn run_once(extra: &[&str], model: &Path) -> BrakeCommand {
+        let mut argv = vec!["brake-proc", "--model", model.to_str().unwrap()];
+        argv.extend_from_slice(extra);
+        let args = Args::try_parse_from(argv).unwrap();
+        let (lane, decision, track) = check_args(&args).unwrap();
+        let mut detector = load_detector(&args).unwrap();
+        let mut decider = Decider::new(decision, lane, Tracker::new(track));
+        let name = FixedText::new(detector.model.name());
+        let mut detections = Vec::new();
+        process_frame(
+            &rgb_frame(4),
+            1,
+            &mut detector,
+            &mut decider,
+            &args,
+            name,
+            &mut Stats::new(),
+            &mut 0,
+            &mut detections,
+        )
+    }
+
+    #[test]
+    fn paper_mode_brakes_for_a_confident_car_ahead() {
+        let model = detector_file("confident.onnx", 6.0);
+        let cmd = run_once(&["--brake-mode", "paper"], &model);
+        assert_eq!(cmd.status, CommandStatus::Valid);
+        assert_eq!(cmd.mode, BrakeMode::Paper);
+        assert_eq!((cmd.detections, cmd.in_lane), (1, 1));
+        assert!(cmd.confidence > 0.99);
+        assert_eq!(cmd.brake, 1.0);
+        assert_eq!((cmd.frame_seq, cmd.frames_skipped), (4, 1));
+        // Below the paper threshold: detected, no braking.
+        let model = detector_file("unsure.onnx", 1.5);
+        let cmd = run_once(
+            &["--brake-mode", "paper", "--score-threshold", "0.3"],
+            &model,
+        );
+        assert_eq!((cmd.detections, cmd.brake), (1, 0.0));
+    }
+
+    #[test]
+    fn geometric_mode_measures_the_car_ahead() {
+        // Box bottom at y = 0.65 of a 240-row frame; camera 1.2 m high, pitch 0, hfov 70°:
+        // fy = 160 / tan 35° = 228.5 px, row 156 is 36 px below the centre → ground 7.6 m; the box
+        // is 96 px wide → width estimate 228.5 × 1.8 / 96 = 4.3 m. They disagree by more than
+        // 1.5x, so the nearer one is used.
+        let model = detector_file("geometric.onnx", 6.0);
+        let cmd = run_once(&[], &model);
+        assert_eq!(cmd.mode, BrakeMode::Geometric);
+        assert!(
+            (cmd.nearest_distance_m - 4.28).abs() < 0.05,
+            "{}",
+            cmd.nearest_distance_m
+        );
+        // With a wider tolerance the two are averaged.
+        let cmd = run_once(&["--estimate-tolerance", "2"], &model);
+        assert!(
+            (cmd.nearest_distance_m - 5.95).abs() < 0.1,
+            "{}",
+            cmd.nearest_distance_m
+        );
+        assert!(cmd.ttc_s.is_infinite());
+        // 15 m/s default speed: full braking below 3 + 7.5 = 10.5 m.
+        assert_eq!(cmd.brake, 1.0);
+    }
+
+    #[test]
+    fn a_nan_detector_output_is_published_invalid() {
+        let model = detector_file("nan.onnx", f32::NAN);
+        let cmd = run_once(&["--brake-mode", "paper"], &model);
+        assert_eq!(cmd.status, CommandStatus::Invalid);
+        assert_eq!(cmd.brake, 0.0);
+    }
+
     #[test]
     fn help_explains_every_flag() {
         Args::command().debug_assert();
@@ -597,9 +760,22 @@ mod tests {
         let (lane, decision, _) = check_args(&args).expect("defaults valid");
         assert_eq!(lane, LaneRegion::default());
         assert_eq!(decision.mode, BrakeMode::Geometric);
-        let args = Args::parse_from(["brake-proc", "--lane-top-x", "0.6,0.4"]);
+        let args = Args::try_parse_from(["brake-proc", "--lane-top-x", "0.6,0.4"]).unwrap();
         assert!(check_args(&args).is_err());
-        let args = Args::parse_from(["brake-proc", "--camera-pitch-deg", "-2", "--brake-mode", "paper"]);
+        let args = Args::try_parse_from(["brake-proc", "--lane-top-x", "0.4"]).unwrap();
+        assert!(check_args(&args)
+            .unwrap_err()
+            .to_string()
+            .contains("lane-top-x"));
+        let args = Args::try_parse_from(["brake-proc", "--lane-bottom-x", "0.0,1.0"]).unwrap();
+        assert_eq!(check_args(&args).unwrap().0.bottom_right_x, 1.0);
+        let args = Args::parse_from([
+            "brake-proc",
+            "--camera-pitch-deg",
+            "-2",
+            "--brake-mode",
+            "paper",
+        ]);
         assert_eq!(check_args(&args).unwrap().1.mode, BrakeMode::Paper);
     }
 }

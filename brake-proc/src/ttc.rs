@@ -124,8 +124,8 @@ impl Tracker {
         self.samples.retain(|s| time_s - s.0 <= window);
 
         let span = self.samples.first().map_or(0.0, |s| time_s - s.0);
-        let enough =
-            self.samples.len() >= self.config.min_samples && span >= f64::from(self.config.min_span_s);
+        let enough = self.samples.len() >= self.config.min_samples
+            && span >= f64::from(self.config.min_span_s);
         match self.fit(time_s).filter(|_| enough) {
             Some((smoothed, slope)) => {
                 let distance = smoothed.max(0.0);

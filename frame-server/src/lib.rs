@@ -1,9 +1,9 @@
 //! dualdrive's frame-server: captures frames from a [`source::Source`] and publishes them over
 //! iceoryx2 with loan → fill in place → send.
 
-pub mod source;
 #[cfg(feature = "sim")]
 pub mod simsource;
+pub mod source;
 pub mod strip;
 
 use std::sync::atomic::{AtomicBool, Ordering};

@@ -173,7 +173,9 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
                 warmup: Duration::from_secs_f64(cli.warmup_s.clamp(0.0, 3600.0)),
                 key_deadline: Duration::from_millis(cli.key_deadline_ms),
             };
-            Box::new(SimSource::new(node, spec_of(cli)?, opts).context("cannot start the simulator")?)
+            Box::new(
+                SimSource::new(node, spec_of(cli)?, opts).context("cannot start the simulator")?,
+            )
         }
         #[cfg(not(feature = "sim"))]
         SourceArg::Sim => bail!("this frame-server was built without the `sim` feature"),
@@ -214,10 +216,14 @@ fn run(cli: &Cli) -> Result<()> {
         (None, Some(d)) => Some((d * fps).round() as u64),
         _ => None,
     };
-    let mut strip = cli
-        .strip
-        .as_ref()
-        .map(|_| Strip::new(spec, cli.strip_frames, total, (fps * 5.0).round().max(1.0) as u64));
+    let mut strip = cli.strip.as_ref().map(|_| {
+        Strip::new(
+            spec,
+            cli.strip_frames,
+            total,
+            (fps * 5.0).round().max(1.0) as u64,
+        )
+    });
     tracing::info!(
         source = ?source.kind(),
         width = spec.width,
@@ -247,7 +253,8 @@ fn run(cli: &Cli) -> Result<()> {
                 .get("world_seconds")
                 .and_then(|v| v.as_f64())
                 .unwrap_or_else(|| started.elapsed().as_secs_f64());
-            if elapsed >= d {
+            // Half a frame of tolerance: world time is a sum of 1/fps steps.
+            if elapsed + 0.5 / fps >= d {
                 ended_by = "--duration reached";
                 break;
             }
@@ -303,12 +310,18 @@ fn run(cli: &Cli) -> Result<()> {
             last_report = Instant::now();
             let rate = published as f64 / started.elapsed().as_secs_f64().max(1e-9);
             if unconsumed_since_report > 0 {
-                tracing::warn!("{unconsumed_since_report} frames since the last report had no subscriber");
+                tracing::warn!(
+                    "{unconsumed_since_report} frames since the last report had no subscriber"
+                );
             }
             unconsumed_since_report = 0;
             match source.progress() {
-                Some(p) => tracing::info!("{published} frames ({rate:.1}/s, {unconsumed} unconsumed, {late} late); {p}"),
-                None => tracing::info!("{published} frames ({rate:.1}/s, {unconsumed} unconsumed, {late} late)"),
+                Some(p) => tracing::info!(
+                    "{published} frames ({rate:.1}/s, {unconsumed} unconsumed, {late} late); {p}"
+                ),
+                None => tracing::info!(
+                    "{published} frames ({rate:.1}/s, {unconsumed} unconsumed, {late} late)"
+                ),
             }
         }
     }

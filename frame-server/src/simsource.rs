@@ -58,6 +58,9 @@ pub struct SimSource {
     sum_abs_offset: f64,
     max_abs_offset: f32,
     last_seq: u64,
+    /// During the lockstep warm-up the world stands still: its frame is rendered once and
+    /// republished, so the drive after warm-up does not depend on how long the models took.
+    still_frame: Vec<u8>,
 }
 
 fn sim_err(e: impl std::fmt::Display) -> SourceError {
@@ -113,6 +116,7 @@ impl SimSource {
             sum_abs_offset: 0.0,
             max_abs_offset: 0.0,
             last_seq: 0,
+            still_frame: Vec::new(),
         })
     }
 
@@ -139,7 +143,13 @@ impl SimSource {
     fn input_of(state: Option<&KeyState>) -> sim::DriverInput {
         match state {
             Some(k) => sim::DriverInput::Keys {
-                duty: k.duty.map(|d| if d.is_finite() { d.clamp(0.0, 1.0) } else { 0.0 }),
+                duty: k.duty.map(|d| {
+                    if d.is_finite() {
+                        d.clamp(0.0, 1.0)
+                    } else {
+                        0.0
+                    }
+                }),
             },
             None => sim::DriverInput::NONE,
         }
@@ -200,7 +210,8 @@ impl Source for SimSource {
         if self.opts.clock == Clock::Realtime && seq > 0 {
             self.drain_keys()?;
             let now = schemas::monotonic_ns();
-            let fresh = now.saturating_sub(self.latest_rx_ns) <= self.opts.key_deadline.as_nanos() as u64;
+            let fresh =
+                now.saturating_sub(self.latest_rx_ns) <= self.opts.key_deadline.as_nanos() as u64;
             let state = if fresh { self.latest } else { None };
             if !fresh && self.latest.is_some() {
                 self.stale_keys += 1;
@@ -225,10 +236,17 @@ impl Source for SimSource {
     }
 
     fn fill(&mut self, pixels: &mut [u8]) {
+        if !self.warmed_up && self.still_frame.len() == pixels.len() {
+            pixels.copy_from_slice(&self.still_frame);
+            return;
+        }
         if let Err(e) = self.world.try_render(pixels) {
             // The frame spec was validated against the world's camera, so this is a bug.
             tracing::error!("simulator render failed: {e}");
             pixels.fill(0);
+        }
+        if !self.warmed_up {
+            self.still_frame = pixels.to_vec();
         }
     }
 
@@ -255,7 +273,10 @@ impl Source for SimSource {
             if normal || now.saturating_sub(started) >= self.opts.warmup.as_nanos() as u64 {
                 self.warmed_up = true;
                 if normal {
-                    tracing::info!(frames = self.warmup_frames, "actuator normal: the world starts moving");
+                    tracing::info!(
+                        frames = self.warmup_frames,
+                        "actuator normal: the world starts moving"
+                    );
                 } else {
                     tracing::warn!("warm-up timed out ({:?}) without the actuator reaching normal; the world starts anyway", self.opts.warmup);
                 }

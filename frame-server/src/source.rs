@@ -225,32 +225,50 @@ impl Images {
         want_size: Option<(u32, u32)>,
     ) -> Result<Self, SourceError> {
         if !dir.is_dir() {
-            return Err(dataset_err(dir, "is not a directory (expected a dataset written by `sim collect`)"));
+            return Err(dataset_err(
+                dir,
+                "is not a directory (expected a dataset written by `sim collect`)",
+            ));
         }
         let meta_path = dir.join("dataset.json");
         let (mut width, mut height, mut format, mut fps) = (None, None, None, None);
         if meta_path.exists() {
             let meta = read_json(&meta_path)?;
             if meta.get("format").and_then(|f| f.as_str()) != Some("dualdrive-dataset") {
-                return Err(dataset_err(&meta_path, "\"format\" is not \"dualdrive-dataset\""));
+                return Err(dataset_err(
+                    &meta_path,
+                    "\"format\" is not \"dualdrive-dataset\"",
+                ));
             }
             width = meta.get("width").and_then(|v| v.as_u64()).map(|v| v as u32);
-            height = meta.get("height").and_then(|v| v.as_u64()).map(|v| v as u32);
+            height = meta
+                .get("height")
+                .and_then(|v| v.as_u64())
+                .map(|v| v as u32);
             format = match meta.get("pixel_format").and_then(|v| v.as_str()) {
                 Some("gray8") => Some(PixelFormat::Gray8),
                 Some("rgb8") => Some(PixelFormat::Rgb8),
                 Some(other) => {
-                    return Err(dataset_err(&meta_path, format!("unknown pixel_format {other:?} (gray8|rgb8)")))
+                    return Err(dataset_err(
+                        &meta_path,
+                        format!("unknown pixel_format {other:?} (gray8|rgb8)"),
+                    ))
                 }
                 None => None,
             };
-            fps = meta.get("fps").and_then(|v| v.as_f64()).filter(|f| *f > 0.0);
+            fps = meta
+                .get("fps")
+                .and_then(|v| v.as_f64())
+                .filter(|f| *f > 0.0);
         }
         let camera = Self::camera(&dir.join("camera.json"))?;
         let entries = Self::entries(dir)?;
-        let first = entries
-            .first()
-            .ok_or_else(|| dataset_err(dir, "has no frames (labels.csv rows with an existing PNG, or frames/*.png)"))?;
+        let first = entries.first().ok_or_else(|| {
+            dataset_err(
+                dir,
+                "has no frames (labels.csv rows with an existing PNG, or frames/*.png)",
+            )
+        })?;
         // Size and format from the first PNG where dataset.json does not say.
         let (w0, h0, f0) = png_header(&first.path)?;
         let width = width.unwrap_or(w0);
@@ -328,12 +346,15 @@ impl Images {
                 .map(str::trim)
                 .collect();
             let col = |name: &str| header.iter().position(|h| *h == name);
-            let frame_col = col("frame").ok_or_else(|| dataset_err(&labels, "has no \"frame\" column"))?;
+            let frame_col =
+                col("frame").ok_or_else(|| dataset_err(&labels, "has no \"frame\" column"))?;
             let speed_col = col("speed_mps");
             let mut entries = Vec::new();
             for line in lines.filter(|l| !l.trim().is_empty()) {
                 let fields: Vec<&str> = line.split(',').collect();
-                let Some(frame) = fields.get(frame_col) else { continue };
+                let Some(frame) = fields.get(frame_col) else {
+                    continue;
+                };
                 let path = dir.join(frame.trim());
                 if !path.exists() {
                     continue; // an interrupted collection: trust rows whose PNG exists
@@ -521,7 +542,11 @@ mod tests {
                 let img = image::GrayImage::from_pixel(8, 6, image::Luma([i as u8 * 10]));
                 img.save(dir.join(&name)).expect("png");
             }
-            labels.push_str(&format!("{name},0,{i},{},0.0,0.0,{}.5,0,0,0,highway,day,sunny,1\n", i as f32 / 10.0, i));
+            labels.push_str(&format!(
+                "{name},0,{i},{},0.0,0.0,{}.5,0,0,0,highway,day,sunny,1\n",
+                i as f32 / 10.0,
+                i
+            ));
         }
         std::fs::write(dir.join("labels.csv"), labels).expect("write");
     }
@@ -539,7 +564,10 @@ mod tests {
         let mut src = Images::open(&dir, None, None).expect("open");
         assert_eq!(src.len(), 3);
         assert_eq!(src.recorded_fps(), Some(10.0));
-        assert_eq!(src.spec(), FrameSpec::new(8, 6, PixelFormat::Gray8).expect("spec"));
+        assert_eq!(
+            src.spec(),
+            FrameSpec::new(8, 6, PixelFormat::Gray8).expect("spec")
+        );
         let mut values = Vec::new();
         let mut speeds = Vec::new();
         let mut px = vec![0u8; 48];
@@ -565,9 +593,14 @@ mod tests {
     #[test]
     fn images_bad_input_is_a_clear_error() {
         let dir = tempdir("bad");
-        assert!(matches!(Images::open(&dir, None, None), Err(SourceError::Dataset { .. })));
+        assert!(matches!(
+            Images::open(&dir, None, None),
+            Err(SourceError::Dataset { .. })
+        ));
         write_dataset(&dir, 2, None);
-        let err = Images::open(&dir, None, Some((160, 120))).err().expect("size mismatch");
+        let err = Images::open(&dir, None, Some((160, 120)))
+            .err()
+            .expect("size mismatch");
         assert!(err.to_string().contains("do not match"), "{err}");
         // A truncated PNG: opened fine (header), refused at its frame with its name.
         let bad = dir.join("frames/000001.png");
@@ -575,7 +608,7 @@ mod tests {
         std::fs::write(&bad, &bytes[..bytes.len() / 2]).expect("truncate");
         let mut src = Images::open(&dir, None, None).expect("open");
         src.prepare(0).expect("first frame fine");
-        let err = src.prepare(1).err().expect("truncated");
+        let err = src.prepare(1).expect_err("truncated");
         assert!(err.to_string().contains("000001.png"), "{err}");
         std::fs::write(dir.join("dataset.json"), "{not json").expect("write");
         let err = Images::open(&dir, None, None).err().expect("bad json");

@@ -40,7 +40,7 @@ impl Strip {
                 let step = (t / self.count as u64).max(1);
                 seq % step == step / 2 && self.frames.len() < self.count
             }
-            Plan::Every(e) => seq % e == 0,
+            Plan::Every(e) => seq.is_multiple_of(e),
         }
     }
 
@@ -126,6 +126,9 @@ mod tests {
                 s.keep(q, &[0; 12]);
             }
         }
-        assert_eq!(s.frames.iter().map(|f| f.0).collect::<Vec<_>>(), vec![20, 25]);
+        assert_eq!(
+            s.frames.iter().map(|f| f.0).collect::<Vec<_>>(),
+            vec![20, 25]
+        );
     }
 }

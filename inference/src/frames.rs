@@ -65,12 +65,13 @@ pub fn run_frame_loop<E: Debug + Display>(
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
         .map_err(|e| FrameLoopError::WaitSet(format!("{e:?}")))?;
-    let _frames = waitset
-        .attach_notification(inbox.listener())
-        .map_err(|e| FrameLoopError::Attach {
-            what: "the frame listener",
-            detail: format!("{e:?}"),
-        })?;
+    let _frames =
+        waitset
+            .attach_notification(inbox.listener())
+            .map_err(|e| FrameLoopError::Attach {
+                what: "the frame listener",
+                detail: format!("{e:?}"),
+            })?;
     let _tick = waitset
         .attach_interval(tick)
         .map_err(|e| FrameLoopError::Attach {

@@ -21,14 +21,14 @@ pub mod process;
 pub mod synthetic;
 pub mod timing;
 
+pub use frames::{run_frame_loop, FrameLoopError, SkipCounter, Wake};
 pub use metadata::{
     AnchorSpec, DetectionMetadata, InputColor, InputSpec, MetadataError, ModelMetadata, Task,
 };
 pub use model::{
-    max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model, ModelFile,
-    Optimisation, RunError,
+    max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model, ModelFile, Optimisation,
+    RunError,
 };
-pub use frames::{run_frame_loop, FrameLoopError, SkipCounter, Wake};
 pub use prep::{ImageView, PrepError, Preprocessor};
 pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};
 

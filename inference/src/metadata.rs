@@ -290,13 +290,13 @@ pub struct DetectionMetadata {
 
 impl DetectionMetadata {
     pub fn parse(meta: &ModelMetadata) -> Result<Self, MetadataError> {
-        let classes_text = meta.require(KEY_CLASSES, "a comma list starting with \"background\"")?;
+        let classes_text =
+            meta.require(KEY_CLASSES, "a comma list starting with \"background\"")?;
         let classes: Vec<String> = classes_text
             .split(',')
             .map(|c| c.trim().to_string())
             .collect();
-        if classes.len() < 2 || classes[0] != "background" || classes.iter().any(String::is_empty)
-        {
+        if classes.len() < 2 || classes[0] != "background" || classes.iter().any(String::is_empty) {
             return Err(invalid(
                 KEY_CLASSES,
                 "a comma list of at least 2 names, index 0 = \"background\"",
@@ -359,8 +359,11 @@ impl DetectionMetadata {
             ));
         }
         let weights_text = meta.get(KEY_BOX_CODER_WEIGHTS).unwrap_or("10,10,5,5");
-        let weights: Vec<f32> =
-            parse_list(KEY_BOX_CODER_WEIGHTS, weights_text, "4 numbers such as 10,10,5,5")?;
+        let weights: Vec<f32> = parse_list(
+            KEY_BOX_CODER_WEIGHTS,
+            weights_text,
+            "4 numbers such as 10,10,5,5",
+        )?;
         let box_coder_weights: [f32; 4] = match weights.as_slice() {
             [a, b, c, d] if weights.iter().all(|w| w.is_finite() && *w > 0.0) => [*a, *b, *c, *d],
             _ => {

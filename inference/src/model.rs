@@ -43,7 +43,9 @@ pub enum LoadErrorKind {
     InputCount { found: usize },
     #[error("input {name:?} has element type {found}, expected float32")]
     InputType { name: String, found: String },
-    #[error("input {name:?} has shape {found}, but metadata dualdrive.input_shape declares {expected}")]
+    #[error(
+        "input {name:?} has shape {found}, but metadata dualdrive.input_shape declares {expected}"
+    )]
     InputShape {
         name: String,
         expected: String,
@@ -79,7 +81,9 @@ pub enum LoadErrorKind {
 pub enum RunError {
     #[error("model {model}: tract run failed: {detail}")]
     Tract { model: String, detail: String },
-    #[error("model {model}: output {index} is not a plain f32 tensor of {expected} values: {detail}")]
+    #[error(
+        "model {model}: output {index} is not a plain f32 tensor of {expected} values: {detail}"
+    )]
     Output {
         model: String,
         index: usize,
@@ -179,7 +183,10 @@ impl ModelFile {
         let proto = onnx()
             .proto_model_for_read(&mut bytes.as_slice())
             .map_err(|e| fail(LoadErrorKind::Decode(format!("{e:#}"))))?;
-        let graph = proto.graph.as_ref().ok_or_else(|| fail(LoadErrorKind::NoGraph))?;
+        let graph = proto
+            .graph
+            .as_ref()
+            .ok_or_else(|| fail(LoadErrorKind::NoGraph))?;
         if graph.node.is_empty() || graph.output.is_empty() {
             return Err(fail(LoadErrorKind::NoGraph));
         }
@@ -285,7 +292,11 @@ impl ModelFile {
     }
 
     /// Checks shapes, pins the input to batch 1, optimises and prepares a reusable state.
-    pub fn into_model(self, expect: &Expect, optimisation: Optimisation) -> Result<Model, LoadError> {
+    pub fn into_model(
+        self,
+        expect: &Expect,
+        optimisation: Optimisation,
+    ) -> Result<Model, LoadError> {
         self.check_input()?;
         let input_shape = self.metadata.input.shape();
         let names = self.output_names();
@@ -321,7 +332,13 @@ impl ModelFile {
             let expected = expect
                 .outputs
                 .iter()
-                .map(|o| format!("{} {}", o.name.as_deref().unwrap_or("output"), shape_text(&o.shape)))
+                .map(|o| {
+                    format!(
+                        "{} {}",
+                        o.name.as_deref().unwrap_or("output"),
+                        shape_text(&o.shape)
+                    )
+                })
                 .collect::<Vec<_>>()
                 .join(", ");
             return Err(self.fail(LoadErrorKind::OutputCount {
@@ -334,12 +351,15 @@ impl ModelFile {
         let mut output_index = Vec::with_capacity(expect.outputs.len());
         for (position, wanted) in expect.outputs.iter().enumerate() {
             let index = match &wanted.name {
-                Some(name) => found.iter().position(|(n, _, _)| n == name).ok_or_else(|| {
-                    self.fail(LoadErrorKind::MissingOutput {
-                        name: name.clone(),
-                        found: describe_found(),
-                    })
-                })?,
+                Some(name) => found
+                    .iter()
+                    .position(|(n, _, _)| n == name)
+                    .ok_or_else(|| {
+                        self.fail(LoadErrorKind::MissingOutput {
+                            name: name.clone(),
+                            found: describe_found(),
+                        })
+                    })?,
                 None => position,
             };
             let (name, text, concrete) = &found[index];
@@ -416,11 +436,18 @@ impl ModelFile {
             }
         };
         let input = probe_input(&self.metadata.input.shape());
-        let (ref_out, ref_us) = time_runs(&mut reference, &input, 5).map_err(err)?;
-        let (cand_out, cand_us) = time_runs(&mut candidate, &input, 5).map_err(err)?;
+        // Interleaved best-of-7: the minimum is robust to other processes' interference.
+        let (mut ref_out, mut ref_us) = (Vec::new(), u64::MAX);
+        let (mut cand_out, mut cand_us) = (Vec::new(), u64::MAX);
+        for _ in 0..7 {
+            let (out, us) = time_runs(&mut reference, &input, 1).map_err(err)?;
+            (ref_out, ref_us) = (out, ref_us.min(us));
+            let (out, us) = time_runs(&mut candidate, &input, 1).map_err(err)?;
+            (cand_out, cand_us) = (out, cand_us.min(us));
+        }
         let diff = max_abs_diff(&ref_out, &cand_out);
         let scale = ref_out.iter().fold(1.0f32, |m, v| m.max(v.abs()));
-        if !(diff <= 1e-4 * scale) {
+        if diff.is_nan() || diff > 1e-4 * scale {
             tracing::warn!(model = %self.path.display(), max_abs_diff = diff, "conv_nhwc plan disagrees with the plain plan, using the plain plan");
             return Ok((reference, "plain"));
         }
@@ -667,11 +694,18 @@ mod tests {
         let missing = std::env::temp_dir().join("surely-not-here-7c1d.onnx");
         let err = Model::load(&missing, &Expect::steering(), Optimisation::Plain).unwrap_err();
         assert!(matches!(err.kind, LoadErrorKind::NotFound));
-        assert!(err.to_string().contains("surely-not-here-7c1d.onnx"), "{err}");
+        assert!(
+            err.to_string().contains("surely-not-here-7c1d.onnx"),
+            "{err}"
+        );
 
         let empty = temp_file("empty.onnx", b"");
         assert!(matches!(
-            kind(Model::load(&empty, &Expect::steering(), Optimisation::Plain)),
+            kind(Model::load(
+                &empty,
+                &Expect::steering(),
+                Optimisation::Plain
+            )),
             LoadErrorKind::Empty
         ));
 
@@ -679,8 +713,7 @@ mod tests {
         for cut in [bytes.len() / 3, bytes.len() / 2, bytes.len() - 7] {
             let truncated = temp_file(&format!("truncated-{cut}.onnx"), &bytes[..cut]);
             let err = Model::load(&truncated, &Expect::steering(), Optimisation::Plain)
-                .err()
-                .expect("a truncated model must be refused");
+                .expect_err("a truncated model must be refused");
             assert!(err.to_string().contains("truncated-"), "{err}");
         }
 
@@ -705,29 +738,50 @@ mod tests {
     fn wrong_shapes_and_task_are_refused_with_expected_and_found() {
         // Graph input disagrees with the metadata.
         let meta = synthetic::steering_metadata("tiny", 12, 16);
-        let path = temp_file("bad-input.onnx", &synthetic::steering_model(&meta, [1, 1, 10, 16], 1, 1.0, 0.0));
+        let path = temp_file(
+            "bad-input.onnx",
+            &synthetic::steering_model(&meta, [1, 1, 10, 16], 1, 1.0, 0.0),
+        );
         let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
-        assert!(matches!(err.kind, LoadErrorKind::InputShape { .. }), "{err}");
+        assert!(
+            matches!(err.kind, LoadErrorKind::InputShape { .. }),
+            "{err}"
+        );
         let text = err.to_string();
-        assert!(text.contains("[1,1,10,16]") && text.contains("[1,1,12,16]"), "{text}");
+        assert!(
+            text.contains("[1,1,10,16]") && text.contains("[1,1,12,16]"),
+            "{text}"
+        );
 
         // Output [1, 3] where [1, 1] is needed.
-        let path = temp_file("bad-output.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 3, 1.0, 0.0));
+        let path = temp_file(
+            "bad-output.onnx",
+            &synthetic::steering_model(&meta, [1, 1, 12, 16], 3, 1.0, 0.0),
+        );
         let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
-        assert!(matches!(err.kind, LoadErrorKind::OutputShape { .. }), "{err}");
+        assert!(
+            matches!(err.kind, LoadErrorKind::OutputShape { .. }),
+            "{err}"
+        );
         assert!(err.to_string().contains("[1,3]") && err.to_string().contains("[1,1]"));
 
         // A detection model where steering is expected.
         let mut meta = synthetic::steering_metadata("tiny", 12, 16);
         meta.insert(KEY_TASK.to_string(), "detection".to_string());
-        let path = temp_file("bad-task.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0));
+        let path = temp_file(
+            "bad-task.onnx",
+            &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0),
+        );
         let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
         assert!(matches!(err.kind, LoadErrorKind::Task { .. }), "{err}");
 
         // Metadata missing a key.
         let mut meta = synthetic::steering_metadata("tiny", 12, 16);
         meta.remove(KEY_INPUT_SHAPE);
-        let path = temp_file("no-shape.onnx", &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0));
+        let path = temp_file(
+            "no-shape.onnx",
+            &synthetic::steering_model(&meta, [1, 1, 12, 16], 1, 1.0, 0.0),
+        );
         let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
         assert!(err.to_string().contains("dualdrive.input_shape"), "{err}");
     }
@@ -738,12 +792,21 @@ mod tests {
         let meta = synthetic::detector_metadata(8, 8, "background,car", anchors);
         let cls = [0.0, 1.0, 2.0, 3.0];
         let boxes = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8];
-        let path = temp_file("det.onnx", &synthetic::detector_model(&meta, 8, 8, &cls, 2, &boxes));
+        let path = temp_file(
+            "det.onnx",
+            &synthetic::detector_model(&meta, 8, 8, &cls, 2, &boxes),
+        );
         let expect = Expect {
             task: Task::Detection,
             outputs: vec![
-                ExpectedOutput { name: Some("bbox_regression".into()), shape: vec![1, 2, 4] },
-                ExpectedOutput { name: Some("cls_logits".into()), shape: vec![1, 2, 2] },
+                ExpectedOutput {
+                    name: Some("bbox_regression".into()),
+                    shape: vec![1, 2, 4],
+                },
+                ExpectedOutput {
+                    name: Some("cls_logits".into()),
+                    shape: vec![1, 2, 2],
+                },
             ],
         };
         let mut model = Model::load(&path, &expect, Optimisation::Auto).expect("load");
@@ -754,7 +817,10 @@ mod tests {
 
         // The same detector offered as a steering model: refused on its outputs.
         let err = Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap_err();
-        assert!(matches!(err.kind, LoadErrorKind::OutputCount { .. }), "{err}");
+        assert!(
+            matches!(err.kind, LoadErrorKind::OutputCount { .. }),
+            "{err}"
+        );
         assert!(err.to_string().contains("cls_logits"), "{err}");
     }
 }

@@ -143,9 +143,13 @@ impl Preprocessor {
         }
         let px = image.pixels;
         match (image.format, self.spec.color) {
-            (PixelFormat::Gray8, InputColor::Gray) => self.resample::<1>(image, out, |i| [px[i] as f32]),
+            (PixelFormat::Gray8, InputColor::Gray) => {
+                self.resample::<1>(image, out, |i| [px[i] as f32])
+            }
             (PixelFormat::Rgb8, InputColor::Gray) => self.resample::<1>(image, out, |i| {
-                [0.299 * px[3 * i] as f32 + 0.587 * px[3 * i + 1] as f32 + 0.114 * px[3 * i + 2] as f32]
+                [0.299 * px[3 * i] as f32
+                    + 0.587 * px[3 * i + 1] as f32
+                    + 0.114 * px[3 * i + 2] as f32]
             }),
             (PixelFormat::Gray8, InputColor::Rgb) => self.resample::<3>(image, out, |i| {
                 let g = px[i] as f32;
@@ -290,12 +294,18 @@ mod tests {
         let mut prep = Preprocessor::new(&spec(InputColor::Gray, 1, 1, 0.0, 1.0 / 255.0));
         let mut out = vec![0.0; 1];
         let a = [10u8, 30];
-        prep.prepare(&ImageView::new(PixelFormat::Gray8, 2, 1, &a).unwrap(), &mut out)
-            .unwrap();
+        prep.prepare(
+            &ImageView::new(PixelFormat::Gray8, 2, 1, &a).unwrap(),
+            &mut out,
+        )
+        .unwrap();
         assert!(close(&out, &[20.0]));
         let b = [7u8];
-        prep.prepare(&ImageView::new(PixelFormat::Gray8, 1, 1, &b).unwrap(), &mut out)
-            .unwrap();
+        prep.prepare(
+            &ImageView::new(PixelFormat::Gray8, 1, 1, &b).unwrap(),
+            &mut out,
+        )
+        .unwrap();
         assert!(close(&out, &[7.0]));
     }
 
@@ -304,7 +314,11 @@ mod tests {
         let pixels = [0u8; 5];
         assert!(matches!(
             ImageView::new(PixelFormat::Gray8, 3, 2, &pixels),
-            Err(PrepError::Pixels { expected: 6, found: 5, .. })
+            Err(PrepError::Pixels {
+                expected: 6,
+                found: 5,
+                ..
+            })
         ));
         let pixels = [0u8; 6];
         let image = ImageView::new(PixelFormat::Gray8, 3, 2, &pixels).unwrap();
@@ -312,7 +326,10 @@ mod tests {
         let mut out = vec![0.0; 5];
         assert!(matches!(
             prep.prepare(&image, &mut out),
-            Err(PrepError::Buffer { expected: 6, found: 5 })
+            Err(PrepError::Buffer {
+                expected: 6,
+                found: 5
+            })
         ));
     }
 

@@ -4,12 +4,16 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 /// Logs to stderr; `RUST_LOG` is honoured (default `info`), `json` switches to JSON lines.
+/// iceoryx2's own log follows `IOX2_LOG_LEVEL` (default `error`: it otherwise warns at every
+/// start that no config file exists).
 pub fn init_tracing(json: bool) {
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
-        .with_writer(std::io::stderr);
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()));
     // A second initialisation (tests) is harmless: keep the first subscriber.
     let _ = if json {
         builder.json().try_init()
@@ -67,10 +71,12 @@ pub fn bench(
         height: spec.height,
         pixels: &pixels,
     };
-    model.fill_input(|input| prep.prepare(&image, input))?.map_err(|e| crate::RunError::Tract {
-        model: model_name_for(model),
-        detail: e.to_string(),
-    })?;
+    model
+        .fill_input(|input| prep.prepare(&image, input))?
+        .map_err(|e| crate::RunError::Tract {
+            model: model_name_for(model),
+            detail: e.to_string(),
+        })?;
     for _ in 0..(runs / 10).max(3) {
         model.run()?;
     }
@@ -85,4 +91,10 @@ pub fn bench(
 
 fn model_name_for(model: &crate::Model) -> String {
     model.path().display().to_string()
+}
+
+/// Rate limit for repeated warnings: true for the first 5 occurrences, then every 100th, so a
+/// stream of bad frames cannot flood the log.
+pub fn worth_logging(occurrence: u64) -> bool {
+    occurrence <= 5 || occurrence.rem_euclid(100) == 0
 }

@@ -37,8 +37,8 @@ const NAMED: &[(&str, u32, u16)] = &[
 
 /// Set-1 scancodes of the letters a..z.
 const LETTER_SCANCODES: [u16; 26] = [
-    0x1E, 0x30, 0x2E, 0x20, 0x12, 0x21, 0x22, 0x23, 0x17, 0x24, 0x25, 0x26, 0x32, 0x31, 0x18,
-    0x19, 0x10, 0x13, 0x1F, 0x14, 0x16, 0x2F, 0x11, 0x2D, 0x15, 0x2C,
+    0x1E, 0x30, 0x2E, 0x20, 0x12, 0x21, 0x22, 0x23, 0x17, 0x24, 0x25, 0x26, 0x32, 0x31, 0x18, 0x19,
+    0x10, 0x13, 0x1F, 0x14, 0x16, 0x2F, 0x11, 0x2D, 0x15, 0x2C,
 ];
 /// Set-1 scancodes of the digits 0..9.
 const DIGIT_SCANCODES: [u16; 10] = [0x0B, 0x02, 0x03, 0x04, 0x05, 0x06, 0x07, 0x08, 0x09, 0x0A];
@@ -62,7 +62,9 @@ impl OsKey {
         if n.contains(':') {
             let (mut keysym, mut scancode) = (None, None);
             for part in n.split('/') {
-                let (kind, value) = part.split_once(':').ok_or_else(|| bad("expected kind:value"))?;
+                let (kind, value) = part
+                    .split_once(':')
+                    .ok_or_else(|| bad("expected kind:value"))?;
                 let v = parse_number(value).ok_or_else(|| bad("code is not a number"))?;
                 match kind.trim().to_ascii_lowercase().as_str() {
                     "keysym" => keysym = Some(v),
@@ -120,7 +122,12 @@ pub struct KeyMap {
 impl Default for KeyMap {
     /// W, A, S, D and space themselves (GTA V's default driving keys).
     fn default() -> Self {
-        let k = |n: &str| OsKey::parse(n).unwrap_or(OsKey { keysym: 0, scancode: 0 });
+        let k = |n: &str| {
+            OsKey::parse(n).unwrap_or(OsKey {
+                keysym: 0,
+                scancode: 0,
+            })
+        };
         Self {
             keys: [k("w"), k("a"), k("s"), k("d"), k("space")],
         }
@@ -161,7 +168,10 @@ impl KeyMap {
             reason,
         };
         let mut map = Self::default();
-        if path.extension().is_some_and(|e| e.eq_ignore_ascii_case("json")) {
+        if path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("json"))
+        {
             let entries: BTreeMap<String, String> =
                 serde_json::from_str(&text).map_err(|e| bad(e.to_string()))?;
             for (ours, theirs) in entries {
@@ -173,11 +183,14 @@ impl KeyMap {
                 if line.is_empty() {
                     continue;
                 }
-                let (ours, theirs) = line
-                    .split_once('=')
-                    .ok_or_else(|| bad(format!("line {}: {line:?} is not key = \"name\"", i + 1)))?;
+                let (ours, theirs) = line.split_once('=').ok_or_else(|| {
+                    bad(format!("line {}: {line:?} is not key = \"name\"", i + 1))
+                })?;
                 let theirs = theirs.trim().trim_matches('"');
-                map.set(Key::from_name(ours.trim().trim_matches('"'))?, OsKey::parse(theirs)?);
+                map.set(
+                    Key::from_name(ours.trim().trim_matches('"'))?,
+                    OsKey::parse(theirs)?,
+                );
             }
         }
         Ok(map)
@@ -211,21 +224,66 @@ mod tests {
     #[test]
     fn defaults_are_wasd_space_with_scancodes() {
         let m = KeyMap::default();
-        assert_eq!(m.get(Key::W), OsKey { keysym: 0x77, scancode: 0x11 });
-        assert_eq!(m.get(Key::A), OsKey { keysym: 0x61, scancode: 0x1E });
-        assert_eq!(m.get(Key::S), OsKey { keysym: 0x73, scancode: 0x1F });
-        assert_eq!(m.get(Key::D), OsKey { keysym: 0x64, scancode: 0x20 });
-        assert_eq!(m.get(Key::Space), OsKey { keysym: 0x20, scancode: 0x39 });
+        assert_eq!(
+            m.get(Key::W),
+            OsKey {
+                keysym: 0x77,
+                scancode: 0x11
+            }
+        );
+        assert_eq!(
+            m.get(Key::A),
+            OsKey {
+                keysym: 0x61,
+                scancode: 0x1E
+            }
+        );
+        assert_eq!(
+            m.get(Key::S),
+            OsKey {
+                keysym: 0x73,
+                scancode: 0x1F
+            }
+        );
+        assert_eq!(
+            m.get(Key::D),
+            OsKey {
+                keysym: 0x64,
+                scancode: 0x20
+            }
+        );
+        assert_eq!(
+            m.get(Key::Space),
+            OsKey {
+                keysym: 0x20,
+                scancode: 0x39
+            }
+        );
     }
 
     #[test]
     fn inline_map_overrides_only_named_keys() {
         let m = KeyMap::parse("w=up, a=LEFT,space=keysym:0xff0d/scancode:0x1c").expect("parse");
-        assert_eq!(m.get(Key::W), OsKey { keysym: 0xff52, scancode: 0xE048 });
+        assert_eq!(
+            m.get(Key::W),
+            OsKey {
+                keysym: 0xff52,
+                scancode: 0xE048
+            }
+        );
         assert_eq!(m.get(Key::A).keysym, 0xff51);
         assert_eq!(m.get(Key::S), KeyMap::default().get(Key::S));
-        assert_eq!(m.get(Key::Space), OsKey { keysym: 0xff0d, scancode: 0x1c });
-        assert_eq!(KeyMap::parse("w=W,a=A,s=S,d=D,space=space"), Ok(KeyMap::default()));
+        assert_eq!(
+            m.get(Key::Space),
+            OsKey {
+                keysym: 0xff0d,
+                scancode: 0x1c
+            }
+        );
+        assert_eq!(
+            KeyMap::parse("w=W,a=A,s=S,d=D,space=space").ok(),
+            Some(KeyMap::default())
+        );
     }
 
     #[test]
@@ -249,9 +307,16 @@ mod tests {
         assert_eq!(m.get(Key::W).keysym, 'i' as u32);
         assert_eq!(m.get(Key::S).scancode, 0x25);
         let toml = dir.join("map.toml");
-        std::fs::write(&toml, "# GTA V on a keypad\nw = \"8\"\nspace = \"enter\"\n").expect("write");
+        std::fs::write(&toml, "# GTA V on a keypad\nw = \"8\"\nspace = \"enter\"\n")
+            .expect("write");
         let m = KeyMap::load(toml.to_str().expect("utf8")).expect("toml map");
-        assert_eq!(m.get(Key::W), OsKey { keysym: '8' as u32, scancode: 0x09 });
+        assert_eq!(
+            m.get(Key::W),
+            OsKey {
+                keysym: '8' as u32,
+                scancode: 0x09
+            }
+        );
         assert_eq!(m.get(Key::Space).keysym, 0xff0d);
         std::fs::write(&toml, "w: 8\n").expect("write");
         assert!(KeyMap::load(toml.to_str().expect("utf8")).is_err());

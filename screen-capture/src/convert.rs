@@ -57,6 +57,10 @@ pub struct Converter {
     xs: Vec<(u32, u32, u32)>,
     ys: Vec<(u32, u32, u32)>,
     acc: Vec<u32>,
+    /// Area downscaling: the output column of every source column, and the source columns per
+    /// output column.
+    col_of: Vec<u32>,
+    col_count: Vec<u32>,
 }
 
 /// Checks an output spec against a source size and returns the effective crop rectangle.
@@ -105,6 +109,13 @@ impl Converter {
         self.xs = axis_table(crop.width, spec.width, spec.filter);
         self.ys = axis_table(crop.height, spec.height, spec.filter);
         self.acc = vec![0; spec.width as usize * 3];
+        self.col_of = (0..crop.width)
+            .map(|sx| (sx as u64 * spec.width as u64 / crop.width as u64) as u32)
+            .collect();
+        self.col_count = vec![0; spec.width as usize];
+        for &o in &self.col_of {
+            self.col_count[o as usize] += 1;
+        }
         self.key = Some(key);
     }
 
@@ -126,10 +137,14 @@ impl Converter {
         }
         let l = src.layout;
         if l.bytes_per_pixel == 0 || l.r.max(l.g).max(l.b) >= l.bytes_per_pixel {
-            return Err(CaptureError::UnsupportedFormat(format!("pixel layout {l:?}")));
+            return Err(CaptureError::UnsupportedFormat(format!(
+                "pixel layout {l:?}"
+            )));
         }
         let min_stride = src.width as usize * l.bytes_per_pixel;
-        if src.stride < min_stride || src.data.len() < src.stride * (src.height as usize - 1) + min_stride {
+        if src.stride < min_stride
+            || src.data.len() < src.stride * (src.height as usize - 1) + min_stride
+        {
             return Err(CaptureError::UnsupportedFormat(format!(
                 "source buffer of {} bytes is too small for {}x{} with stride {}",
                 src.data.len(),
@@ -140,11 +155,87 @@ impl Converter {
         }
         self.tables(crop, spec);
         let out = &mut out[..needed];
+        let same_size = crop.width == spec.width && crop.height == spec.height;
+        let shrinks = crop.width >= spec.width && crop.height >= spec.height;
         match spec.filter {
+            _ if same_size => identity(src, crop, out, spec.format),
+            ScaleFilter::Area if shrinks => self.area_shrink(src, crop, out, spec),
             ScaleFilter::Area => self.area(src, crop, out, spec.format),
             ScaleFilter::Bilinear => self.bilinear(src, crop, out, spec.format),
         }
         Ok(())
+    }
+
+    /// Area average when shrinking on both axes: every source pixel is added once to the output
+    /// pixel it falls in (exact box filter for integer factors).
+    fn area_shrink(
+        &mut self,
+        src: &SourceImage<'_>,
+        crop: Rect,
+        out: &mut [u8],
+        spec: &OutputSpec,
+    ) {
+        let l = src.layout;
+        let bpp = l.bytes_per_pixel;
+        let out_w = spec.width as usize;
+        let opx = spec.format.bytes_per_pixel();
+        let (crop_h, out_h) = (crop.height as u64, spec.height as u64);
+        let factor = if crop.width / spec.width * spec.width == crop.width {
+            (crop.width / spec.width) as usize
+        } else {
+            0
+        };
+        let mut sy = 0u32;
+        for oy in 0..spec.height {
+            // Source rows whose row index maps to this output row.
+            let end = (((oy as u64 + 1) * crop_h).div_ceil(out_h)) as u32;
+            let rows_start = sy;
+            self.acc.fill(0);
+            while sy < end.min(crop.height) && (sy as u64 * out_h / crop_h) as u32 == oy {
+                let start = (crop.y + sy) as usize * src.stride + crop.x as usize * bpp;
+                let row = &src.data[start..start + crop.width as usize * bpp];
+                if factor > 0 {
+                    // Integer factor: sum each block of `factor` pixels in registers.
+                    for (block, a) in row
+                        .chunks_exact(bpp * factor)
+                        .zip(self.acc.chunks_exact_mut(3))
+                    {
+                        let (mut r, mut g, mut b) = (0u32, 0u32, 0u32);
+                        for p in block.chunks_exact(bpp) {
+                            r += p[l.r] as u32;
+                            g += p[l.g] as u32;
+                            b += p[l.b] as u32;
+                        }
+                        a[0] += r;
+                        a[1] += g;
+                        a[2] += b;
+                    }
+                } else {
+                    for (p, &o) in row.chunks_exact(bpp).zip(self.col_of.iter()) {
+                        let a = o as usize * 3;
+                        self.acc[a] += p[l.r] as u32;
+                        self.acc[a + 1] += p[l.g] as u32;
+                        self.acc[a + 2] += p[l.b] as u32;
+                    }
+                }
+                sy += 1;
+            }
+            let rows = (sy - rows_start).max(1);
+            let line = &mut out[oy as usize * out_w * opx..(oy as usize + 1) * out_w * opx];
+            for (ox, &cols) in self.col_count.iter().enumerate() {
+                let n = rows * cols.max(1);
+                let half = n / 2;
+                let a = &self.acc[ox * 3..ox * 3 + 3];
+                write_px(
+                    line,
+                    ox,
+                    spec.format,
+                    (a[0] + half) / n,
+                    (a[1] + half) / n,
+                    (a[2] + half) / n,
+                );
+            }
+        }
     }
 
     fn area(&mut self, src: &SourceImage<'_>, crop: Rect, out: &mut [u8], format: PixelFormat) {
@@ -203,6 +294,33 @@ impl Converter {
                     c[k] = (top * (256 - wy) + bottom * wy + (1 << 15)) >> 16;
                 }
                 write_px(line, ox, format, c[0], c[1], c[2]);
+            }
+        }
+    }
+}
+
+/// Same size: convert pixel by pixel.
+fn identity(src: &SourceImage<'_>, crop: Rect, out: &mut [u8], format: PixelFormat) {
+    let l = src.layout;
+    let bpp = l.bytes_per_pixel;
+    let w = crop.width as usize;
+    let opx = format.bytes_per_pixel();
+    for y in 0..crop.height as usize {
+        let start = (crop.y as usize + y) * src.stride + crop.x as usize * bpp;
+        let row = &src.data[start..start + w * bpp];
+        let line = &mut out[y * w * opx..(y + 1) * w * opx];
+        match format {
+            PixelFormat::Gray8 => {
+                for (o, p) in line.iter_mut().zip(row.chunks_exact(bpp)) {
+                    *o = luma(p[l.r] as u32, p[l.g] as u32, p[l.b] as u32);
+                }
+            }
+            PixelFormat::Rgb8 => {
+                for (o, p) in line.chunks_exact_mut(3).zip(row.chunks_exact(bpp)) {
+                    o[0] = p[l.r];
+                    o[1] = p[l.g];
+                    o[2] = p[l.b];
+                }
             }
         }
     }
@@ -302,9 +420,48 @@ mod tests {
         };
         let mut out = [0u8; 2];
         Converter::new()
-            .convert(&src, &mut out, &spec(2, 1, PixelFormat::Gray8, ScaleFilter::Area))
+            .convert(
+                &src,
+                &mut out,
+                &spec(2, 1, PixelFormat::Gray8, ScaleFilter::Area),
+            )
             .expect("convert");
         assert_eq!(out, [50, 200]);
+    }
+
+    #[test]
+    fn fractional_shrink_and_area_upscale() {
+        // 5 columns → 2: columns 0,1,2 → output 0 and 3,4 → output 1.
+        let data = bgrx(5, 1, |x, _| {
+            let v = [10u8, 20, 30, 100, 200][x as usize];
+            [v, v, v]
+        });
+        let src = SourceImage {
+            data: &data,
+            width: 5,
+            height: 1,
+            stride: 20,
+            layout: PixelLayout::BGRX,
+        };
+        let mut out = [0u8; 2];
+        Converter::new()
+            .convert(
+                &src,
+                &mut out,
+                &spec(2, 1, PixelFormat::Gray8, ScaleFilter::Area),
+            )
+            .expect("convert");
+        assert_eq!(out, [20, 150]);
+        // Upscaling with Area repeats pixels.
+        let mut up = [0u8; 10];
+        Converter::new()
+            .convert(
+                &src,
+                &mut up,
+                &spec(10, 1, PixelFormat::Gray8, ScaleFilter::Area),
+            )
+            .expect("convert");
+        assert_eq!(up, [10, 10, 20, 20, 30, 30, 100, 100, 200, 200]);
     }
 
     #[test]
@@ -323,7 +480,11 @@ mod tests {
         };
         let mut out = [0u8; 3];
         Converter::new()
-            .convert(&src, &mut out, &spec(3, 1, PixelFormat::Gray8, ScaleFilter::Area))
+            .convert(
+                &src,
+                &mut out,
+                &spec(3, 1, PixelFormat::Gray8, ScaleFilter::Area),
+            )
             .expect("convert");
         assert_eq!(out, [77, 149, 29]);
     }
@@ -355,7 +516,9 @@ mod tests {
             height: 2,
         });
         let mut out = [0u8; 4];
-        Converter::new().convert(&src, &mut out, &s).expect("convert");
+        Converter::new()
+            .convert(&src, &mut out, &s)
+            .expect("convert");
         assert_eq!(out, [24, 25, 34, 35]);
         s.crop = Some(Rect {
             x: 5,
@@ -371,7 +534,11 @@ mod tests {
 
     #[test]
     fn bilinear_interpolates_between_columns() {
-        let data = bgrx(2, 1, |x, _| if x == 0 { [0, 0, 0] } else { [200, 200, 200] });
+        let data = bgrx(
+            2,
+            1,
+            |x, _| if x == 0 { [0, 0, 0] } else { [200, 200, 200] },
+        );
         let src = SourceImage {
             data: &data,
             width: 2,
@@ -381,7 +548,11 @@ mod tests {
         };
         let mut out = [0u8; 12];
         Converter::new()
-            .convert(&src, &mut out, &spec(4, 1, PixelFormat::Rgb8, ScaleFilter::Bilinear))
+            .convert(
+                &src,
+                &mut out,
+                &spec(4, 1, PixelFormat::Rgb8, ScaleFilter::Bilinear),
+            )
             .expect("convert");
         // Output centres at source 0 (clamped), 0.25, 0.75, 1 (clamped).
         assert_eq!([out[0], out[3], out[6], out[9]], [0, 50, 150, 200]);
@@ -399,11 +570,19 @@ mod tests {
         };
         let mut out = [0u8; 3];
         assert!(matches!(
-            Converter::new().convert(&src, &mut out, &spec(2, 2, PixelFormat::Rgb8, ScaleFilter::Area)),
+            Converter::new().convert(
+                &src,
+                &mut out,
+                &spec(2, 2, PixelFormat::Rgb8, ScaleFilter::Area)
+            ),
             Err(CaptureError::BufferTooSmall { needed: 12, got: 3 })
         ));
         assert!(matches!(
-            Converter::new().convert(&src, &mut out, &spec(0, 2, PixelFormat::Gray8, ScaleFilter::Area)),
+            Converter::new().convert(
+                &src,
+                &mut out,
+                &spec(0, 2, PixelFormat::Gray8, ScaleFilter::Area)
+            ),
             Err(CaptureError::InvalidSpec(_))
         ));
     }

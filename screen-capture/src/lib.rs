@@ -149,12 +149,18 @@ impl OutputSpec {
 pub enum CaptureError {
     #[error("cannot connect to X display {display:?}: {detail} (is an X server running and DISPLAY set?)")]
     NoDisplay { display: String, detail: String },
-    #[error("no window titled {title:?}; windows that exist: {}", list_titles(available))]
+    #[error(
+        "no window titled {title:?}; windows that exist: {}",
+        list_titles(available)
+    )]
     WindowNotFound {
         title: String,
         available: Vec<String>,
     },
-    #[error("several windows match {title:?}: {}; give the exact title", list_titles(matches))]
+    #[error(
+        "several windows match {title:?}: {}; give the exact title",
+        list_titles(matches)
+    )]
     AmbiguousWindow { title: String, matches: Vec<String> },
     #[error("window {0:#x} does not exist (closed?)")]
     WindowGone(u64),
@@ -292,6 +298,9 @@ mod tests {
             Err(CaptureError::AmbiguousWindow { .. })
         ));
         let e = pick_window("nope", &w).unwrap_err().to_string();
-        assert!(e.contains("\"Grand Theft Auto V\"") && e.contains("nope"), "{e}");
+        assert!(
+            e.contains("\"Grand Theft Auto V\"") && e.contains("nope"),
+            "{e}"
+        );
     }
 }

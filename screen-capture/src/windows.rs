@@ -13,13 +13,13 @@ use std::ptr::null_mut;
 use windows_sys::Win32::Foundation::{BOOL, HWND, LPARAM, RECT};
 use windows_sys::Win32::Graphics::Gdi::{
     BitBlt, CreateCompatibleDC, CreateDIBSection, DeleteDC, DeleteObject, GetDC, ReleaseDC,
-    SelectObject, BITMAPINFO, BITMAPINFOHEADER, BI_RGB, CAPTUREBLT, DIB_RGB_COLORS, HBITMAP,
-    HDC, HGDIOBJ, SRCCOPY,
+    SelectObject, BITMAPINFO, BITMAPINFOHEADER, BI_RGB, CAPTUREBLT, DIB_RGB_COLORS, HBITMAP, HDC,
+    HGDIOBJ, SRCCOPY,
 };
 use windows_sys::Win32::UI::WindowsAndMessaging::{
-    EnumWindows, GetClientRect, GetSystemMetrics, GetWindowTextLengthW, GetWindowTextW,
-    IsIconic, IsWindow, IsWindowVisible, SM_CXVIRTUALSCREEN, SM_CYVIRTUALSCREEN,
-    SM_XVIRTUALSCREEN, SM_YVIRTUALSCREEN,
+    EnumWindows, GetClientRect, GetSystemMetrics, GetWindowTextLengthW, GetWindowTextW, IsIconic,
+    IsWindow, IsWindowVisible, SM_CXVIRTUALSCREEN, SM_CYVIRTUALSCREEN, SM_XVIRTUALSCREEN,
+    SM_YVIRTUALSCREEN,
 };
 
 use crate::convert::{Converter, PixelLayout, SourceImage};
@@ -121,7 +121,8 @@ impl GdiCapture {
         match target {
             Target::Screen => {}
             Target::Region(r) => {
-                if r.x as u64 + r.width as u64 > vw as u64 || r.y as u64 + r.height as u64 > vh as u64
+                if r.x as u64 + r.width as u64 > vw as u64
+                    || r.y as u64 + r.height as u64 > vh as u64
                 {
                     return Err(CaptureError::RegionOffScreen {
                         region: *r,
@@ -269,11 +270,25 @@ impl ScreenSource for GdiCapture {
             }
             let result = self.ensure_dib(src_dc, w, h).and_then(|()| {
                 let (sx, sy) = if self.hwnd.is_null() {
-                    (self.origin.0 + self.area.x as i32, self.origin.1 + self.area.y as i32)
+                    (
+                        self.origin.0 + self.area.x as i32,
+                        self.origin.1 + self.area.y as i32,
+                    )
                 } else {
                     (0, 0)
                 };
-                if BitBlt(self.mem_dc, 0, 0, w as i32, h as i32, src_dc, sx, sy, SRCCOPY | CAPTUREBLT) == 0 {
+                if BitBlt(
+                    self.mem_dc,
+                    0,
+                    0,
+                    w as i32,
+                    h as i32,
+                    src_dc,
+                    sx,
+                    sy,
+                    SRCCOPY | CAPTUREBLT,
+                ) == 0
+                {
                     return Err(last_error("BitBlt"));
                 }
                 Ok(())
@@ -296,7 +311,10 @@ impl ScreenSource for GdiCapture {
         if self.hwnd.is_null() {
             format!("region {} of the screen via GDI BitBlt", self.area)
         } else {
-            format!("window {:#x} {:?} via GDI BitBlt", self.hwnd as usize, self.title)
+            format!(
+                "window {:#x} {:?} via GDI BitBlt",
+                self.hwnd as usize, self.title
+            )
         }
     }
 }

@@ -70,11 +70,10 @@ impl X11Capture {
             .map(str::to_string)
             .or_else(|| std::env::var("DISPLAY").ok())
             .unwrap_or_default();
-        let (conn, screen_num) =
-            x11rb::connect(display).map_err(|e| CaptureError::NoDisplay {
-                display: display_name.clone(),
-                detail: e.to_string(),
-            })?;
+        let (conn, screen_num) = x11rb::connect(display).map_err(|e| CaptureError::NoDisplay {
+            display: display_name.clone(),
+            detail: e.to_string(),
+        })?;
         let setup = conn.setup();
         let screen = &setup.roots[screen_num];
         let (root, screen_w, screen_h) = (
@@ -86,7 +85,11 @@ impl X11Capture {
         let shm_available = match conn.extension_information(shm::X11_EXTENSION_NAME) {
             Ok(Some(_)) => match conn.shm_query_version().map(|c| c.reply()) {
                 Ok(Ok(v)) => {
-                    debug!(major = v.major_version, minor = v.minor_version, "MIT-SHM available");
+                    debug!(
+                        major = v.major_version,
+                        minor = v.minor_version,
+                        "MIT-SHM available"
+                    );
                     true
                 }
                 _ => false,
@@ -246,7 +249,10 @@ impl X11Capture {
     fn title_of(&self, window: u32) -> Option<String> {
         let net_wm_name = self.atom(b"_NET_WM_NAME").ok()?;
         let utf8 = self.atom(b"UTF8_STRING").ok()?;
-        for (property, ty) in [(net_wm_name, utf8), (AtomEnum::WM_NAME.into(), AtomEnum::ANY.into())] {
+        for (property, ty) in [
+            (net_wm_name, utf8),
+            (AtomEnum::WM_NAME.into(), AtomEnum::ANY.into()),
+        ] {
             let reply = self
                 .conn
                 .get_property(false, window, property, ty, 0, 1024)
@@ -374,13 +380,17 @@ impl X11Capture {
             .unwrap_or((0xff0000, 0xff00, 0xff));
         let byte = |mask: u32| -> Result<usize, CaptureError> {
             let shift = mask.trailing_zeros();
-            if mask.count_ones() != 8 || shift % 8 != 0 || mask >> shift != 0xff {
+            if mask.count_ones() != 8 || shift & 7 != 0 || mask >> shift != 0xff {
                 return Err(CaptureError::UnsupportedFormat(format!(
                     "colour mask {mask:#x} is not one whole byte"
                 )));
             }
             let b = (shift / 8) as usize;
-            Ok(if self.image_order == ImageOrder::MSB_FIRST { 3 - b } else { b })
+            Ok(if self.image_order == ImageOrder::MSB_FIRST {
+                3 - b
+            } else {
+                b
+            })
         };
         Ok(PixelLayout {
             bytes_per_pixel: 4,
@@ -496,9 +506,16 @@ impl ScreenSource for X11Capture {
     fn describe(&self) -> String {
         let what = match &self.window {
             Some((id, title)) => format!("window {id:#x} {title:?}"),
-            None => format!("region {} of the {}x{} screen", self.area, self.screen_w, self.screen_h),
+            None => format!(
+                "region {} of the {}x{} screen",
+                self.area, self.screen_w, self.screen_h
+            ),
         };
-        let how = if self.uses_shm() { "MIT-SHM" } else { "GetImage" };
+        let how = if self.uses_shm() {
+            "MIT-SHM"
+        } else {
+            "GetImage"
+        };
         format!("{what} on X display {:?} via {how}", self.display)
     }
 }

@@ -48,7 +48,7 @@ pub fn max_wheel_angle(v: f64) -> f64 {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Ego {
     pub s: f64,
-    /// Lateral position of the rear axle centre... of the vehicle centre (positive left).
+    /// Lateral position of the vehicle centre (positive left of the centreline).
     pub d: f64,
     /// Heading relative to the road tangent (positive = turned left).
     pub psi: f64,

@@ -91,6 +91,7 @@ pub struct Renderer {
     yn: Vec<f32>,
     /// Headlight cone factor per column (it depends only on x / z).
     cone: Vec<f32>,
+    inv_fx: f32,
     /// Ridge elevation per column (highway), empty when none.
     hill: Vec<f32>,
     /// Per quarter metre of depth: headlight intensity along the axis and fog transmission.
@@ -116,6 +117,8 @@ pub struct Renderer {
 struct Section {
     bands: Vec<crate::road::Band>,
     markings: Vec<crate::road::Marking>,
+    /// 1 / dash period of each marking (0 for solid lines).
+    inv_period: Vec<f32>,
     d0: f32,
     /// Surface per 5 cm of d.
     surface: Vec<Surface>,
@@ -167,8 +170,9 @@ impl Section {
                 let per = TEX_S as f32 * TEX_CELL_S;
                 let w = s / per;
                 let pud = |s: f32| {
-                    value_noise(s * 0.12, d * 0.55, 23) * 0.7
-                        + value_noise(s * 0.4, d * 1.3, 29) * 0.3
+                    // Puddles a few metres long: big enough to swallow a dash, not a lane.
+                    value_noise(s * 0.3, d * 0.8, 23) * 0.65
+                        + value_noise(s * 0.9, d * 2.0, 29) * 0.35
                 };
                 let p = pud(s) * (1.0 - w) + pud(s - per) * w;
                 let patch = |s: f32| value_noise(s * 0.08, d * 0.3, 11);
@@ -176,7 +180,13 @@ impl Section {
                 tex.push([(p * 255.0) as u8, (q * 255.0) as u8]);
             }
         }
+        let inv_period = road
+            .markings
+            .iter()
+            .map(|m| m.dash.map(|(_, p)| 1.0 / p).unwrap_or(0.0))
+            .collect();
         Section {
+            inv_period,
             bands: road.bands.clone(),
             markings: road.markings.clone(),
             d0,
@@ -199,29 +209,24 @@ impl Section {
         self.tex[j * TEX_S + i][1] as f32 * (1.0 / 255.0)
     }
 
-    /// Bilinear texture lookup, both channels in [0, 1].
+    /// Bilinear lookup of the puddle channel in [0, 1].
     #[inline]
-    fn tex(&self, s: f32, d: f32) -> [f32; 2] {
-        let u = s / TEX_CELL_S;
-        let v = (d - self.d0) / TEX_CELL_D;
+    fn puddle(&self, s: f32, d: f32) -> f32 {
+        let u = s * (1.0 / TEX_CELL_S);
+        let v = (d - self.d0) * (1.0 / TEX_CELL_D);
         let (uf, vf) = (ffloor(u), ffloor(v));
         let (fu, fv) = (u - uf, v - vf);
-        // Power-of-two sizes: masking wraps negatives too (two's complement).
         let i0 = (uf as i32 as usize) & (TEX_S - 1);
         let j0 = (vf as i32 as usize) & (TEX_D - 1);
         let i1 = (i0 + 1) & (TEX_S - 1);
         let j1 = (j0 + 1) & (TEX_D - 1);
-        let a = self.tex[j0 * TEX_S + i0];
-        let b = self.tex[j0 * TEX_S + i1];
-        let c = self.tex[j1 * TEX_S + i0];
-        let e = self.tex[j1 * TEX_S + i1];
-        let mut out = [0.0; 2];
-        for k in 0..2 {
-            let top = a[k] as f32 + (b[k] as f32 - a[k] as f32) * fu;
-            let bot = c[k] as f32 + (e[k] as f32 - c[k] as f32) * fu;
-            out[k] = (top + (bot - top) * fv) * (1.0 / 255.0);
-        }
-        out
+        let a = self.tex[j0 * TEX_S + i0][0] as f32;
+        let b = self.tex[j0 * TEX_S + i1][0] as f32;
+        let c = self.tex[j1 * TEX_S + i0][0] as f32;
+        let e = self.tex[j1 * TEX_S + i1][0] as f32;
+        let top = a + (b - a) * fu;
+        let bot = c + (e - c) * fu;
+        (top + (bot - top) * fv) * (1.0 / 255.0)
     }
 }
 
@@ -292,7 +297,7 @@ impl Renderer {
             })
             .collect();
         let lamp_lut = (0..LAMP_LUT_LEN)
-            .map(|r2| 40.0 / (30.0 + r2 as f32 + LAMP_HEIGHT * LAMP_HEIGHT))
+            .map(|r2| 70.0 / (20.0 + r2 as f32 + LAMP_HEIGHT * LAMP_HEIGHT))
             .collect();
         Renderer {
             z_lut,
@@ -305,6 +310,7 @@ impl Renderer {
             xn,
             yn,
             cone,
+            inv_fx: 1.0 / intr.fx,
             hill: Vec::new(),
             emissive: Vec::new(),
             bbox: Vec::new(),
@@ -482,13 +488,11 @@ impl Renderer {
             let yn = self.yn[y];
             // World z of the ray direction for this row (right has no z component).
             let dz = pose.down.z * yn + pose.fwd.z;
-            let sky_t = clamp01(-dz * 3.0 + 0.1).min(1.0);
             let sky = if dz >= 0.0 {
                 lerp3(look.sky_horizon, look.sky_top, clamp01(dz * 2.5))
             } else {
                 look.sky_horizon
             };
-            let _ = sky_t;
             // Background ground distance for this row (camera z).
             let ground_z = if dz < -1e-4 {
                 cam_z / -dz
@@ -547,7 +551,8 @@ impl Renderer {
                     }
                     M_ROAD | M_JUNCTION | M_STUB => {
                         let a = self.g.attr[i];
-                        let foot = z / self.intr.fx;
+                        // Ground footprint of the pixel (metres) and its inverse, without a divide.
+                        let foot = z * self.inv_fx;
                         let (alb, puddle) =
                             road_albedo(&self.section, mat == M_JUNCTION, a[0], a[1], foot, look);
                         albedo = alb;
@@ -841,7 +846,11 @@ fn road_albedo(
     };
     // Fine grain only where it is larger than a pixel (farther it would only alias).
     let grain = if foot < 0.05 {
-        0.5 * (hash2((s * 10.0) as i32, (d * 10.0) as i32, 3) - 0.5)
+        // One multiply-xorshift hash of the 10 cm cell: cheap, and plenty for grain.
+        let h = ((s * 10.0) as i32 as u32).wrapping_mul(0x9E37_79B1)
+            ^ ((d * 10.0) as i32 as u32).wrapping_mul(0x85EB_CA77);
+        let h = h.wrapping_mul(0xC2B2_AE3D);
+        ((h >> 16) as f32 * (1.0 / 65536.0) - 0.5) * 0.5
     } else {
         0.0
     };
@@ -868,7 +877,7 @@ fn road_albedo(
     if look.rain && (surface == Surface::Asphalt || surface == Surface::Parking) {
         c = mul3(c, 0.55);
         // Bilinear so puddle edges are smooth curves, not cells.
-        puddle = sec.tex(s, d)[0] > 0.64;
+        puddle = sec.puddle(s, d) > 0.64;
     }
     if puddle {
         return (c, true);
@@ -887,11 +896,12 @@ fn road_albedo(
         let dist = (d - m.d).abs();
         // Coverage of the line within the pixel's footprint (box filter).
         let fw = foot.max(0.02);
-        let cover = clamp01((half + 0.5 * fw - dist) / fw).min(clamp01(2.0 * half / fw));
+        let inv_fw = 1.0 / fw;
+        let cover = clamp01((half + 0.5 * fw - dist) * inv_fw).min(clamp01(2.0 * half * inv_fw));
         if cover > 0.0 {
             let on = match m.dash {
                 None => true,
-                Some((len, period)) => frac(s / period) * period < len,
+                Some((len, period)) => frac(s * sec.inv_period[mi as usize]) * period < len,
             };
             if on {
                 let paintc = if m.yellow {
@@ -1043,8 +1053,9 @@ impl SceneBuilder {
     }
 
     fn junctions(&mut self, road: &RoadNet, s_ego: f64) {
-        let half = road.d_max as f64;
+        let road_half = road.d_max as f64;
         for j in &road.junctions {
+            let half = j.half;
             let r = road.s_dist(s_ego, 0.5 * (j.s0 + j.s1));
             if r < -60.0 || r > self.look.view_m + 60.0 {
                 continue;
@@ -1077,13 +1088,14 @@ impl SceneBuilder {
                 while a < half + 80.0 {
                     let b = a + 20.0;
                     let q = [
-                        self.local(p(a, -half), -0.02),
-                        self.local(p(b, -half), -0.02),
-                        self.local(p(b, half), -0.02),
-                        self.local(p(a, half), -0.02),
+                        self.local(p(a, -road_half), -0.02),
+                        self.local(p(b, -road_half), -0.02),
+                        self.local(p(b, road_half), -0.02),
+                        self.local(p(a, road_half), -0.02),
                     ];
-                    let (sa, sb) = (a as f32, b as f32);
-                    let h = half as f32;
+                    // The stub's s starts where its zebra would be (0 at the square's edge).
+                    let (sa, sb) = ((a - half) as f32, (b - half) as f32);
+                    let h = road_half as f32;
                     self.quad(
                         q,
                         [[sa, -h], [sb, -h], [sb, h], [sa, h]],
@@ -1092,8 +1104,6 @@ impl SceneBuilder {
                     );
                     a = b;
                 }
-                // Buildings on the stub's corners, so the crossing looks like a street.
-                let _ = an;
             }
         }
     }
@@ -1104,7 +1114,6 @@ impl SceneBuilder {
             if r < -40.0 || r > self.look.view_m {
                 continue;
             }
-            let base = pack(M_FACADE, [0; 3]);
             let salt = b.salt & 0xff_ffff;
             let h = b.height;
             let c = b
@@ -1125,7 +1134,6 @@ impl SceneBuilder {
                     (b.albedo[1] as f32 * shade).min(255.0) as u8,
                     (b.albedo[2] as f32 * shade).min(255.0) as u8,
                 ];
-                let _ = base;
                 // Colour in the packed word; salt keyed into the window hash via the colour bits.
                 let mc = pack(M_FACADE, col) ^ ((salt & 0x7) << 8);
                 let len = e.len();
@@ -1166,12 +1174,10 @@ impl SceneBuilder {
                 pc,
                 0,
             );
-            let lat = head - foot;
             let up = v3(0.0, 0.0, 0.12);
             let a0 = v3(foot.x, foot.y, LAMP_HEIGHT);
             let a1 = v3(head.x, head.y, LAMP_HEIGHT);
             self.quad([a0, a1, a1 + up, a0 + up], [[0.0; 2]; 4], pc, 0);
-            let _ = lat;
             let lamp = if self.look.night {
                 pack(M_EMIT, [255, 230, 170])
             } else {

@@ -65,6 +65,8 @@ pub struct Junction {
     pub axis: f64,
     /// Headings of the stub roads leaving the centre (the loop itself covers the others).
     pub arms: Vec<f64>,
+    /// Half size of the crossing's square of plain asphalt.
+    pub half: f64,
 }
 
 /// A box standing beside the road (city buildings).
@@ -567,15 +569,17 @@ impl RoadNet {
                         let den = dx0 * dy1 - dy0 * dx1;
                         let t = ((x1 - x0) * dy1 - (y1 - y0) * dx1) / den;
                         let c = (x0 + t * dx0, y0 + t * dy0);
-                        // The crossing spans the loop from where it enters the square to where it leaves.
-                        let enter = s0 + t - half;
-                        let leave = s1 - (((x1 - c.0).powi(2) + (y1 - c.1).powi(2)).sqrt()) + half;
+                        // The crossing's square must hold the whole turn: its half size is at
+                        // least the corner point's distance from where the turn starts.
+                        let t_out = ((x1 - c.0).powi(2) + (y1 - c.1).powi(2)).sqrt();
+                        let sq = half.max(t).max(t_out);
                         self.junctions.push(Junction {
-                            s0: enter,
-                            s1: leave,
+                            s0: s0 + t - sq,
+                            s1: s1 - t_out + sq,
                             centre: c,
                             axis: h_in,
                             arms: vec![h_in, h_out + PI],
+                            half: sq,
                         });
                     }
                     s = end;
@@ -596,6 +600,7 @@ impl RoadNet {
                 centre: self.pos(sc, 0.0),
                 axis: h,
                 arms: vec![h + FRAC_PI_2, h - FRAC_PI_2],
+                half,
             });
         }
         self.junctions.sort_by(|a, b| a.s0.total_cmp(&b.s0));
@@ -630,6 +635,7 @@ impl RoadNet {
 
     fn city_dressing(&mut self, rng: &mut Rng) {
         let kerb = self.d_max + 0.5;
+        let mut extra = Vec::new();
         // Buildings: both sides, in runs between crossings, set back behind the sidewalk.
         for side in [-1.0f32, 1.0] {
             let mut s = 0.0f64;
@@ -680,6 +686,54 @@ impl RoadNet {
                 s += width + gap;
             }
         }
+        // Along the side streets too, so crossings look like streets and not open plains.
+        let kerb = self.d_max as f64 + 0.5;
+        for j in &self.junctions {
+            let jc = 0.5 * (j.s0 + j.s1);
+            for &arm in &j.arms {
+                let (u, n) = ((arm.cos(), arm.sin()), (-arm.sin(), arm.cos()));
+                let at = |a: f64, b: f64| {
+                    (
+                        j.centre.0 + u.0 * a + n.0 * b,
+                        j.centre.1 + u.1 * a + n.1 * b,
+                    )
+                };
+                for side in [-1.0f64, 1.0] {
+                    let mut a = j.half + 1.0;
+                    while a < j.half + 75.0 {
+                        let width = rng.range(10.0, 24.0) as f64;
+                        let depth = rng.range(10.0, 20.0) as f64;
+                        let (d0, d1) = (side * kerb, side * (kerb + depth));
+                        let p = [at(a, d0), at(a + width, d0), at(a + width, d1), at(a, d1)];
+                        let mut corners = p.map(|(x, y)| (x as f32, y as f32));
+                        if side > 0.0 {
+                            corners.reverse();
+                        }
+                        let tone = rng.range(0.45, 0.9);
+                        let warm = rng.range(-0.1, 0.1);
+                        let albedo = [
+                            (255.0 * (tone + warm)).clamp(0.0, 255.0) as u8,
+                            (255.0 * tone) as u8,
+                            (255.0 * (tone - warm)).clamp(0.0, 255.0) as u8,
+                        ];
+                        let height = rng.range(7.0, 30.0);
+                        let salt = rng.next_u64() as u32;
+                        // Never on the loop itself (side streets can reach another leg).
+                        if !self.near_loop(&p, kerb - 0.5) {
+                            extra.push(Building {
+                                corners,
+                                height,
+                                albedo,
+                                salt,
+                                s: jc,
+                            });
+                        }
+                        a += width + rng.range(0.0, 3.0) as f64;
+                    }
+                }
+            }
+        }
+        self.buildings.append(&mut extra);
         self.buildings.sort_by(|a, b| a.s.total_cmp(&b.s));
         // Street lights every 30 m, alternating sides, not inside crossings.
         let mut s = 5.0;
@@ -726,6 +780,18 @@ impl RoadNet {
             }
         }
         self.trees.sort_by(|a, b| a.s.total_cmp(&b.s));
+    }
+
+    /// Whether any of `pts` (or the middle of the first and third) lies within `dist` of the
+    /// centreline.
+    fn near_loop(&self, pts: &[(f64, f64); 4], dist: f64) -> bool {
+        let mid = (0.5 * (pts[0].0 + pts[2].0), 0.5 * (pts[0].1 + pts[2].1));
+        let d2 = dist * dist;
+        self.samples.iter().step_by(2).any(|smp| {
+            pts.iter()
+                .chain(std::iter::once(&mid))
+                .any(|p| (p.0 - smp.x).powi(2) + (p.1 - smp.y).powi(2) < d2)
+        })
     }
 
     fn sample(&self, s: f64) -> (Sample, Sample, f64) {

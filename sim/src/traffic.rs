@@ -369,7 +369,7 @@ impl Traffic {
         let Some(ego_lane) = ego_lane else { return };
         let kind = match self.scenario {
             Scenario::Free => {
-                if self.rng.chance(0.5) {
+                if self.rng.chance(0.25) {
                     Scenario::LeadVehicleStops
                 } else {
                     return;
@@ -414,7 +414,7 @@ impl Traffic {
                         side_ok && dir_ok && matches!(v.behaviour, Behaviour::Cruise)
                     })
                     .map(|v| (road.s_dist(ego.0, v.s), v))
-                    .filter(|(a, _)| *a > 10.0 && *a < 45.0)
+                    .filter(|(a, v)| *a > if v.parked { 20.0 } else { 12.0 } && *a < 45.0)
                     .min_by(|a, b| a.0.total_cmp(&b.0));
                 if let Some((_, v)) = cand {
                     let total = rng.range(1.8, 3.2) as f64;

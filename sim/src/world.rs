@@ -307,15 +307,21 @@ impl World {
         let steer = (-delta / max_wheel_angle(e.v)).clamp(-1.0, 1.0);
         // Speed: limiter, curves ahead (decelerating comfortably), and the lead vehicle.
         let mut v_target = self.cfg.speed_limit_mps as f64;
+        let mut a_curve = f64::INFINITY;
         let mut x = 0.0;
         while x < 120.0 {
             let k = self.road.curvature_at(e.s + x).abs();
             if k > 1e-4 {
-                v_target = v_target.min((LAT_ACCEL / k + 2.0 * 2.0 * x).sqrt());
+                let vc = (LAT_ACCEL / k).sqrt();
+                v_target = v_target.min((vc * vc + 2.0 * 2.0 * x).sqrt());
+                // The deceleration that reaches the curve's speed a little before it.
+                if vc < e.v {
+                    a_curve = a_curve.min((vc * vc - e.v * e.v) / (2.0 * (x - 3.0).max(1.0)) * 1.2);
+                }
             }
             x += 3.0;
         }
-        let mut a = 0.8 * (v_target - e.v);
+        let mut a = (0.8 * (v_target - e.v)).min(a_curve);
         if let Some((gap, lead_v)) = self.lead_vehicle() {
             let dv = e.v - lead_v;
             let s_star = 3.0 + (e.v * 1.2 + e.v * dv / (2.0 * (2.0f64 * 3.0).sqrt())).max(0.0);
@@ -333,11 +339,17 @@ impl World {
 
     /// Gap (bumper to bumper) and speed of the nearest vehicle ahead overlapping the ego's path.
     fn lead_vehicle(&self) -> Option<(f64, f64)> {
-        let lane_d = self.road.lanes[self.ego_lane()].d as f64;
+        let lane = self.ego_lane();
+        let lane_d = self.road.lanes[lane].d as f64;
         self.traffic
             .vehicles
             .iter()
-            .filter(|v| (v.d - lane_d).abs() < 0.5 * v.width as f64 + 1.3)
+            .filter(|v| {
+                // Vehicles in the lane, and those already merging into it (a careful driver
+                // reads the indicator).
+                let merging_in = matches!(v.behaviour, crate::traffic::Behaviour::Merging { to, .. } if to == lane);
+                (v.d - lane_d).abs() < 0.5 * v.width as f64 + 1.3 || merging_in
+            })
             .map(|v| {
                 let ahead = self.road.s_dist(self.ego.s, v.s);
                 (
@@ -560,9 +572,14 @@ mod tests {
 
     #[test]
     fn expert_stays_in_lane_for_five_minutes_everywhere() {
-        for cond in Condition::paper_eight() {
-            for seed in [1u64, 2, 3] {
+        for (k, cond) in Condition::paper_eight().into_iter().enumerate() {
+            // Conditions change the look, not the dynamics: give each its own roads.
+            for seed in [1u64, 2, 3].map(|s| s + 10 * k as u64) {
                 let (worst, stats) = drive(seed, cond, 300.0);
+                eprintln!(
+                    "{cond} seed {seed}: worst |offset| {worst:.3} m over {:.0} m",
+                    stats.distance_m
+                );
                 assert!(
                     worst < 0.3,
                     "{cond} seed {seed}: worst offset {worst:.3} m, {stats:?}"
@@ -572,6 +589,45 @@ mod tests {
                     stats.distance_m > 300.0 * 4.0,
                     "{cond} seed {seed}: barely moved, {stats:?}"
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn braking_scenarios_make_the_expert_brake_without_collisions() {
+        for road in ["highway-day-sunny", "city-day-sunny"] {
+            for scenario in [Scenario::LeadVehicleStops, Scenario::CutIn] {
+                let mut cfg = WorldConfig::new(8, road.parse().expect("cond"));
+                cfg.scenario = scenario;
+                let mut w = World::new(cfg).expect("world");
+                let (mut min_v, mut braked, mut lights) = (f64::INFINITY, 0, 0);
+                for _ in 0..(180 * 30) {
+                    let i = w.expert_input();
+                    if let DriverInput::Analog { brake, .. } = i {
+                        braked += usize::from(brake > 0.3);
+                    }
+                    w.step(&i, 1.0 / 30.0);
+                    min_v = min_v.min(w.ego.v);
+                    lights += w
+                        .traffic
+                        .vehicles
+                        .iter()
+                        .filter(|v| v.braking && !v.parked)
+                        .count()
+                        .min(1);
+                }
+                let st = w.stats();
+                assert_eq!(st.collisions, 0, "{road} {scenario}: {st:?}");
+                assert!(
+                    braked > 10 && lights > 10,
+                    "{road} {scenario}: braked {braked} ticks, brake lights {lights}"
+                );
+                if scenario == Scenario::LeadVehicleStops {
+                    assert!(
+                        min_v < 3.0,
+                        "{road}: the ego never slowed for a stopping lead (min {min_v:.1} m/s)"
+                    );
+                }
             }
         }
     }

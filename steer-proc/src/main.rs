@@ -24,7 +24,7 @@ const DEFAULT_MODEL: &str = "models/pilotnet_modified.onnx";
 /// PilotNet ONNX model on the newest one and publishes a steering command (angle in [-1, 1],
 /// -1 = full left) per processed frame. Logging follows RUST_LOG (default "info").
 #[derive(Debug, Parser)]
-#[command(version, about, long_about = None)]
+#[command(version, about, long_about)]
 struct Args {
     /// ONNX steering model (dualdrive metadata, input 1,C,H,W, output [1,1]). A relative path is
     /// taken from the current directory; the default is also looked up next to the repository
@@ -94,6 +94,7 @@ struct Stats {
     invalid: u64,
     inference: LatencyWindow,
     prepare: LatencyWindow,
+    capture_to_start: LatencyWindow,
     capture_to_publish: LatencyWindow,
     total_processed: u64,
     total_skipped: u64,
@@ -108,6 +109,7 @@ impl Stats {
             invalid: 0,
             inference: LatencyWindow::new(4096),
             prepare: LatencyWindow::new(4096),
+            capture_to_start: LatencyWindow::new(4096),
             capture_to_publish: LatencyWindow::new(4096),
             total_processed: 0,
             total_skipped: 0,
@@ -118,6 +120,7 @@ impl Stats {
         let secs = self.window_start.elapsed().as_secs_f64();
         let inf = self.inference.take();
         let prep = self.prepare.take();
+        let start = self.capture_to_start.take();
         let e2e = self.capture_to_publish.take();
         tracing::info!(
             fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
@@ -127,6 +130,7 @@ impl Stats {
             inference_p50_us = inf.p50,
             inference_p99_us = inf.p99,
             prepare_p50_us = prep.p50,
+            capture_to_start_p50_us = start.p50,
             capture_to_publish_p50_us = e2e.p50,
             capture_to_publish_p99_us = e2e.p99,
             total_processed = self.total_processed,
@@ -146,7 +150,6 @@ fn main() -> ExitCode {
     match run(args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            tracing::error!("{e:#}");
             eprintln!("steer-proc: error: {e:#}");
             ExitCode::FAILURE
         }
@@ -188,8 +191,8 @@ fn run(args: Args) -> Result<()> {
     );
 
     let mut stats = Stats::new();
-    let mut summary = (args.summary_secs > 0.0)
-        .then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut summary =
+        (args.summary_secs > 0.0).then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
     let mut warned_frames = 0u64;
 
     run_frame_loop(
@@ -198,8 +201,18 @@ fn run(args: Args) -> Result<()> {
         &running,
         |wake| -> Result<()> {
             if let Wake::Frame { frame, skipped } = wake {
-                let command = process_frame(frame, skipped, &mut model, &mut prep, model_name, &mut stats, &mut warned_frames);
-                steering.send(command).context("cannot publish the steering command")?;
+                let command = process_frame(
+                    frame,
+                    skipped,
+                    &mut model,
+                    &mut prep,
+                    model_name,
+                    &mut stats,
+                    &mut warned_frames,
+                );
+                steering
+                    .send(command)
+                    .context("cannot publish the steering command")?;
                 let publish_us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
                 stats
                     .capture_to_publish
@@ -236,6 +249,10 @@ fn process_frame(
         frames_skipped: skipped,
         model_name,
     };
+    let start_us = schemas::monotonic_ns().saturating_sub(frame.capture_ns) / 1000;
+    stats
+        .capture_to_start
+        .record(u32::try_from(start_us).unwrap_or(u32::MAX));
     stats.processed += 1;
     stats.total_processed += 1;
     stats.skipped += skipped;
@@ -250,7 +267,8 @@ fn process_frame(
             let run = model.run();
             command.inference_us = elapsed_us(started);
             stats.inference.record(command.inference_us);
-            run.map(|()| model.output(0)[0]).map_err(anyhow::Error::from)
+            run.map(|()| model.output(0)[0])
+                .map_err(anyhow::Error::from)
         }
         Ok(Err(e)) => Err(anyhow::Error::from(e).context(format!("frame {}", frame.seq))),
         Err(e) => Err(e.into()),
@@ -262,7 +280,13 @@ fn process_frame(
             command.angle = angle;
             if status == CommandStatus::Invalid {
                 stats.invalid += 1;
-                warn_sometimes(warned, &format!("model output {raw} for frame {} is not finite: published as invalid", frame.seq));
+                warn_sometimes(
+                    warned,
+                    &format!(
+                        "model output {raw} for frame {} is not finite: published as invalid",
+                        frame.seq
+                    ),
+                );
             }
         }
         Err(e) => {
@@ -278,7 +302,7 @@ fn process_frame(
 /// the log.
 fn warn_sometimes(count: &mut u64, message: &str) {
     *count += 1;
-    if *count <= 5 || *count % 100 == 0 {
+    if inference::process::worth_logging(*count) {
         tracing::warn!(occurrence = *count, "{message}");
     }
 }
@@ -303,12 +327,93 @@ mod tests {
         }
     }
 
+    /// A zeroed frame on the heap (900 KB is too big for a test thread's stack).
+    fn gray_frame(seq: u64, width: u32, height: u32, value: u8) -> Box<Frame> {
+        // SAFETY: Frame is plain numbers and arrays of them; all-zero is a valid value.
+        let mut frame: Box<Frame> = unsafe { Box::new_zeroed().assume_init() };
+        frame.version = SCHEMA_VERSION;
+        frame.format = schemas::PixelFormat::Gray8 as u32;
+        frame.width = width;
+        frame.height = height;
+        frame.seq = seq;
+        frame.capture_ns = 1_000 + seq;
+        frame.pixels[..(width * height) as usize].fill(value);
+        frame
+    }
+
+    fn synthetic_model(gain: f32, bias: f32) -> Model {
+        let dir = std::env::temp_dir().join(format!("steer-proc-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join(format!("gain-{gain}-bias-{bias}.onnx"));
+        let meta = inference::synthetic::steering_metadata("synthetic", 12, 16);
+        std::fs::write(
+            &path,
+            inference::synthetic::steering_model(&meta, [1, 1, 12, 16], 1, gain, bias),
+        )
+        .unwrap();
+        Model::load(&path, &Expect::steering(), Optimisation::Plain).unwrap()
+    }
+
+    fn process(model: &mut Model, frame: &Frame) -> SteerCommand {
+        let mut prep = Preprocessor::new(&model.metadata().input);
+        let name = FixedText::new(model.name());
+        process_frame(frame, 2, model, &mut prep, name, &mut Stats::new(), &mut 0)
+    }
+
+    #[test]
+    fn a_frame_becomes_a_clamped_valid_command() {
+        // angle = 3 * mean(pixel / 255) - 1: a white 160x120 frame (resized to 16x12) gives 2 → 1.
+        let mut model = synthetic_model(3.0, -1.0);
+        let cmd = process(&mut model, &gray_frame(7, 160, 120, 255));
+        assert_eq!(cmd.status, CommandStatus::Valid);
+        assert_eq!(cmd.angle, 1.0);
+        assert_eq!(
+            (cmd.frame_seq, cmd.frame_capture_ns, cmd.frames_skipped),
+            (7, 1_007, 2)
+        );
+        assert_eq!(cmd.model_name.as_str(), "synthetic");
+        assert!(cmd.publish_ns > 0);
+        // Mid-gray 51/255 = 0.2 → 3 * 0.2 - 1 = -0.4.
+        let cmd = process(&mut model, &gray_frame(8, 64, 48, 51));
+        assert_eq!(cmd.status, CommandStatus::Valid);
+        assert!((cmd.angle + 0.4).abs() < 1e-5, "{}", cmd.angle);
+    }
+
+    #[test]
+    fn a_nan_model_output_is_published_invalid() {
+        let mut model = synthetic_model(f32::NAN, 0.0);
+        let cmd = process(&mut model, &gray_frame(1, 160, 120, 100));
+        assert_eq!(cmd.status, CommandStatus::Invalid);
+        assert_eq!(cmd.angle, 0.0);
+        let mut model = synthetic_model(f32::INFINITY, 0.0);
+        let cmd = process(&mut model, &gray_frame(2, 160, 120, 100));
+        assert_eq!(cmd.status, CommandStatus::Invalid);
+    }
+
+    #[test]
+    fn a_bad_frame_header_is_published_invalid() {
+        let mut model = synthetic_model(1.0, 0.0);
+        let mut frame = gray_frame(3, 160, 120, 100);
+        frame.format = 9;
+        assert_eq!(process(&mut model, &frame).status, CommandStatus::Invalid);
+        let mut frame = gray_frame(4, 160, 120, 100);
+        frame.version = SCHEMA_VERSION + 1;
+        assert_eq!(process(&mut model, &frame).status, CommandStatus::Invalid);
+    }
+
     #[test]
     fn help_explains_every_flag() {
         use clap::CommandFactory;
         Args::command().debug_assert();
         let help = Args::command().render_long_help().to_string();
-        for flag in ["--model", "--plan", "--node-name", "--summary-secs", "--tick-ms", "--bench"] {
+        for flag in [
+            "--model",
+            "--plan",
+            "--node-name",
+            "--summary-secs",
+            "--tick-ms",
+            "--bench",
+        ] {
             assert!(help.contains(flag), "{flag} missing from --help");
         }
         assert!(help.contains(DEFAULT_MODEL));

@@ -76,10 +76,18 @@ struct Cli {
     #[arg(long)]
     format: Option<String>,
     /// Steering model (ONNX) for steer-proc.
-    #[arg(long, default_value = "models/pilotnet_modified.onnx", env = "DUALDRIVE_STEER_MODEL")]
+    #[arg(
+        long,
+        default_value = "models/pilotnet_modified.onnx",
+        env = "DUALDRIVE_STEER_MODEL"
+    )]
     steer_model: PathBuf,
     /// Detector model (ONNX) for brake-proc.
-    #[arg(long, default_value = "models/detector.onnx", env = "DUALDRIVE_BRAKE_MODEL")]
+    #[arg(
+        long,
+        default_value = "models/detector.onnx",
+        env = "DUALDRIVE_BRAKE_MODEL"
+    )]
     brake_model: PathBuf,
     /// brake-proc's decision: paper or geometric (default: brake-proc's).
     #[arg(long, env = "DUALDRIVE_BRAKE_MODE")]
@@ -222,7 +230,11 @@ fn plan(cli: &Cli) -> Result<Plan> {
     std::fs::create_dir_all(&run_dir)
         .with_context(|| format!("cannot create the run directory {}", run_dir.display()))?;
     let is_sim = cli.source == SourceArg::Sim;
-    let output = cli.output.unwrap_or(if is_sim { OutputArg::Sim } else { OutputArg::Log });
+    let output = cli.output.unwrap_or(if is_sim {
+        OutputArg::Sim
+    } else {
+        OutputArg::Log
+    });
     if output == OutputArg::Sim && !is_sim {
         bail!("--output sim feeds the keys back into the simulator: it needs --source sim");
     }
@@ -234,10 +246,16 @@ fn plan(cli: &Cli) -> Result<Plan> {
     }
     let rd = |f: &str| run_dir.join(f).display().to_string();
 
-    let mut fs: Vec<String> = vec!["--source".into(), format!("{:?}", cli.source).to_lowercase()];
+    let mut fs: Vec<String> = vec![
+        "--source".into(),
+        format!("{:?}", cli.source).to_lowercase(),
+    ];
     match cli.source {
         SourceArg::Images => {
-            let dir = cli.dir.as_ref().ok_or_else(|| anyhow!("--source images needs --dir DATASET_DIR"))?;
+            let dir = cli
+                .dir
+                .as_ref()
+                .ok_or_else(|| anyhow!("--source images needs --dir DATASET_DIR"))?;
             fs.extend(["--dir".into(), dir.display().to_string()]);
         }
         SourceArg::Sim => {
@@ -271,9 +289,15 @@ fn plan(cli: &Cli) -> Result<Plan> {
     fs.extend(["--summary".into(), rd("frame-server-summary.json")]);
     fs.extend(split_args(&cli.frame_server_args));
 
-    let mut steer = vec!["--model".into(), resolve(&cli.steer_model, &bin_dir).display().to_string()];
+    let mut steer = vec![
+        "--model".into(),
+        resolve(&cli.steer_model, &bin_dir).display().to_string(),
+    ];
     steer.extend(split_args(&cli.steer_args));
-    let mut brake = vec!["--model".into(), resolve(&cli.brake_model, &bin_dir).display().to_string()];
+    let mut brake = vec![
+        "--model".into(),
+        resolve(&cli.brake_model, &bin_dir).display().to_string(),
+    ];
     if let Some(m) = &cli.brake_mode {
         brake.extend(["--brake-mode".into(), m.clone()]);
     }
@@ -291,7 +315,10 @@ fn plan(cli: &Cli) -> Result<Plan> {
 
     for name in &cli.only {
         if !NAMES.contains(&name.as_str()) {
-            bail!("--only: unknown process {name:?} (one of {})", NAMES.join(", "));
+            bail!(
+                "--only: unknown process {name:?} (one of {})",
+                NAMES.join(", ")
+            );
         }
     }
     let mut procs = Vec::new();
@@ -343,13 +370,18 @@ fn spawn(p: &mut Proc, run_dir: &Path, events: &mut Events) -> Result<()> {
         .append(true)
         .open(&log_path)
         .with_context(|| format!("cannot open {}", log_path.display()))?;
-    let err = log.try_clone().context("cannot duplicate the log file handle")?;
+    let err = log
+        .try_clone()
+        .context("cannot duplicate the log file handle")?;
     let mut cmd = Command::new(&p.program);
     cmd.args(&p.args)
         .stdin(Stdio::null())
         .stdout(log)
         .stderr(err)
-        .env("IOX2_LOG_LEVEL", std::env::var("IOX2_LOG_LEVEL").unwrap_or_else(|_| "Error".into()));
+        .env(
+            "IOX2_LOG_LEVEL",
+            std::env::var("IOX2_LOG_LEVEL").unwrap_or_else(|_| "Error".into()),
+        );
     // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the child when the
     // supervisor dies, so no process outlives a killed supervisor holding keys.
     unsafe {
@@ -365,7 +397,10 @@ fn spawn(p: &mut Proc, run_dir: &Path, events: &mut Events) -> Result<()> {
     std::fs::write(run_dir.join(format!("{}.pid", p.name)), format!("{pid}\n"))
         .with_context(|| format!("cannot write {}.pid", p.name))?;
     tracing::info!(pid, "started {} {}", p.name, p.args.join(" "));
-    events.log("start", json!({"process": p.name, "pid": pid, "args": p.args}));
+    events.log(
+        "start",
+        json!({"process": p.name, "pid": pid, "args": p.args}),
+    );
     p.child = Some(child);
     p.started = Instant::now();
     p.restart_at = None;
@@ -384,7 +419,11 @@ fn signal(child: &Child, sig: i32) {
 fn stop_all(procs: &mut [Proc], grace: Duration, events: &mut Events, run_dir: &Path) {
     let order = ["frame-server", "steer-proc", "brake-proc", "actuator"];
     for name in order {
-        if let Some(c) = procs.iter().find(|p| p.name == name).and_then(|p| p.child.as_ref()) {
+        if let Some(c) = procs
+            .iter()
+            .find(|p| p.name == name)
+            .and_then(|p| p.child.as_ref())
+        {
             signal(c, libc::SIGTERM);
         }
     }
@@ -396,7 +435,10 @@ fn stop_all(procs: &mut [Proc], grace: Duration, events: &mut Events, run_dir: &
                 match c.try_wait() {
                     Ok(Some(status)) => {
                         let exit = Exit::from_status(status);
-                        events.log("stopped", json!({"process": p.name, "exit": exit.describe()}));
+                        events.log(
+                            "stopped",
+                            json!({"process": p.name, "exit": exit.describe()}),
+                        );
                         tracing::info!("{} stopped ({})", p.name, exit.describe());
                         p.child = None;
                     }
@@ -436,7 +478,10 @@ fn print_summary(run_dir: &Path, restarts: &BTreeMap<&str, u32>, wall: f64, outc
     if let Some(fs) = read_json(&run_dir.join("frame-server-summary.json")) {
         println!(
             "  frames: {} published ({} unconsumed) at {:.1}/s from {}",
-            fs["frames_published"], fs["frames_unconsumed"], fs["fps_achieved"].as_f64().unwrap_or(0.0), fs["source"].as_str().unwrap_or("?")
+            fs["frames_published"],
+            fs["frames_unconsumed"],
+            fs["fps_achieved"].as_f64().unwrap_or(0.0),
+            fs["source"].as_str().unwrap_or("?")
         );
         let s = &fs["source_summary"];
         if s.get("autonomy_pct").is_some() {
@@ -467,9 +512,16 @@ fn print_summary(run_dir: &Path, restarts: &BTreeMap<&str, u32>, wall: f64, outc
     let r: Vec<String> = restarts.iter().map(|(n, c)| format!("{n} {c}")).collect();
     println!("  restarts: {}", r.join(", "));
     if run_dir.join("strip.png").exists() {
-        println!("  strip of the drive: {}", run_dir.join("strip.png").display());
+        println!(
+            "  strip of the drive: {}",
+            run_dir.join("strip.png").display()
+        );
     }
-    println!("  logs: {}/<process>.log, keys: {}/keys.jsonl", run_dir.display(), run_dir.display());
+    println!(
+        "  logs: {}/<process>.log, keys: {}/keys.jsonl",
+        run_dir.display(),
+        run_dir.display()
+    );
 }
 
 fn main() {
@@ -517,9 +569,13 @@ fn run(cli: &Cli) -> Result<bool> {
         stable_after: Duration::from_secs_f64(cli.stable_s.max(0.0)),
     };
     let mut events = Events(
-        File::create(run_dir.join("events.jsonl")).context("cannot create events.jsonl in the run directory")?,
+        File::create(run_dir.join("events.jsonl"))
+            .context("cannot create events.jsonl in the run directory")?,
     );
-    events.log("run", json!({"run_dir": run_dir.display().to_string(), "duration_s": duration}));
+    events.log(
+        "run",
+        json!({"run_dir": run_dir.display().to_string(), "duration_s": duration}),
+    );
     tracing::info!("run directory {}", run_dir.display());
     for p in procs.iter_mut() {
         spawn(p, &run_dir, &mut events)?;
@@ -533,7 +589,11 @@ fn run(cli: &Cli) -> Result<bool> {
     'run: while !stop.load(Ordering::Relaxed) {
         if let (Some(cap), Some(d)) = (wall_cap, duration) {
             if started.elapsed() >= cap || (!has_fs && started.elapsed().as_secs_f64() >= d) {
-                outcome = if has_fs { "wall-clock cap reached" } else { "duration reached" };
+                outcome = if has_fs {
+                    "wall-clock cap reached"
+                } else {
+                    "duration reached"
+                };
                 if has_fs {
                     tracing::warn!("the run did not finish within {cap:?} of wall clock; stopping");
                 }
@@ -544,18 +604,28 @@ fn run(cli: &Cli) -> Result<bool> {
             let p = &mut procs[i];
             if let Some(at) = p.restart_at {
                 if Instant::now() >= at {
-                    events.log("restart", json!({"process": p.name, "restart": p.state.restarts}));
+                    events.log(
+                        "restart",
+                        json!({"process": p.name, "restart": p.state.restarts}),
+                    );
                     tracing::info!("restarting {} (restart {})", p.name, p.state.restarts);
                     spawn(p, &run_dir, &mut events)?;
                 }
                 continue;
             }
-            let Some(child) = p.child.as_mut() else { continue };
-            let Some(status) = child.try_wait().context("waiting for a child")? else { continue };
+            let Some(child) = p.child.as_mut() else {
+                continue;
+            };
+            let Some(status) = child.try_wait().context("waiting for a child")? else {
+                continue;
+            };
             let exit = Exit::from_status(status);
             let ran = p.started.elapsed();
             p.child = None;
-            events.log("exit", json!({"process": p.name, "exit": exit.describe(), "ran_s": ran.as_secs_f64()}));
+            events.log(
+                "exit",
+                json!({"process": p.name, "exit": exit.describe(), "ran_s": ran.as_secs_f64()}),
+            );
             if p.name == "frame-server" && exit.success() {
                 tracing::info!("frame-server finished its source: the run is over");
                 outcome = "finished";
@@ -563,21 +633,42 @@ fn run(cli: &Cli) -> Result<bool> {
             }
             match policy.on_exit(&mut p.state, exit, ran) {
                 Verdict::RestartAfter(delay) => {
-                    tracing::warn!("{} {} after {:.1} s; restarting in {delay:?}", p.name, exit.describe(), ran.as_secs_f64());
-                    events.log("backoff", json!({"process": p.name, "delay_ms": delay.as_millis() as u64}));
+                    tracing::warn!(
+                        "{} {} after {:.1} s; restarting in {delay:?}",
+                        p.name,
+                        exit.describe(),
+                        ran.as_secs_f64()
+                    );
+                    events.log(
+                        "backoff",
+                        json!({"process": p.name, "delay_ms": delay.as_millis() as u64}),
+                    );
                     p.restart_at = Some(Instant::now() + delay);
                 }
                 Verdict::StayDown => {
-                    tracing::warn!("{} {}; not restarted (--restart {:?})", p.name, exit.describe(), cli.restart);
+                    tracing::warn!(
+                        "{} {}; not restarted (--restart {:?})",
+                        p.name,
+                        exit.describe(),
+                        cli.restart
+                    );
                     p.down = true;
-                    if procs.iter().all(|p| p.child.is_none() && p.restart_at.is_none()) {
+                    if procs
+                        .iter()
+                        .all(|p| p.child.is_none() && p.restart_at.is_none())
+                    {
                         outcome = "every process exited";
                         ok = false;
                         break 'run;
                     }
                 }
                 Verdict::GiveUp => {
-                    tracing::error!("{} {}; gave up after {} restarts", p.name, exit.describe(), p.state.restarts);
+                    tracing::error!(
+                        "{} {}; gave up after {} restarts",
+                        p.name,
+                        exit.describe(),
+                        p.state.restarts
+                    );
                     outcome = "a process kept failing";
                     ok = false;
                     break 'run;
@@ -586,11 +677,21 @@ fn run(cli: &Cli) -> Result<bool> {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
-    stop_all(&mut procs, Duration::from_millis(cli.grace_ms), &mut events, &run_dir);
+    stop_all(
+        &mut procs,
+        Duration::from_millis(cli.grace_ms),
+        &mut events,
+        &run_dir,
+    );
     let restarts: BTreeMap<&str, u32> = procs.iter().map(|p| (p.name, p.state.restarts)).collect();
     events.log("end", json!({"outcome": outcome, "restarts": restarts}));
     if !cli.quiet {
-        print_summary(&run_dir, &restarts, started.elapsed().as_secs_f64(), outcome);
+        print_summary(
+            &run_dir,
+            &restarts,
+            started.elapsed().as_secs_f64(),
+            outcome,
+        );
     }
     Ok(ok)
 }

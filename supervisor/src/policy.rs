@@ -154,7 +154,10 @@ mod tests {
     fn never_and_always() {
         let mut s = RestartState::default();
         let t = Duration::from_millis(1);
-        assert_eq!(policy(Restart::Never).on_exit(&mut s, Exit::Signal(9), t), Verdict::StayDown);
+        assert_eq!(
+            policy(Restart::Never).on_exit(&mut s, Exit::Signal(9), t),
+            Verdict::StayDown
+        );
         assert!(matches!(
             policy(Restart::Always).on_exit(&mut s, Exit::Code(0), t),
             Verdict::RestartAfter(_)

@@ -61,7 +61,9 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 /// Serialises the tests of one binary (they share the iceoryx2 services).
 pub fn serial() -> MutexGuard<'static, ()> {
-    SERIAL.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+    SERIAL
+        .lock()
+        .unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
 /// The iceoryx2 prefix of this test binary.
@@ -190,7 +192,10 @@ pub fn spawn_as(scratch: &Scratch, label: &str, binary: &str, args: &[&str]) -> 
         .args(args)
         .current_dir(&scratch.dir)
         .env("IOX2_LOG_LEVEL", "Error")
-        .env("RUST_LOG", std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()))
+        .env(
+            "RUST_LOG",
+            std::env::var("RUST_LOG").unwrap_or_else(|_| "info".into()),
+        )
         .stdin(Stdio::null())
         .stdout(out)
         .stderr(err)
@@ -423,7 +428,9 @@ pub fn held_at(timeline: &[(u64, Vec<String>)], t_ns: u64) -> Vec<String> {
 /// The longest stretch (ns) `key` was held continuously in `[from, to]`.
 pub fn longest_hold(timeline: &[(u64, Vec<String>)], key: &str, from: u64, to: u64) -> u64 {
     let mut longest = 0;
-    let mut since: Option<u64> = held_at(timeline, from).contains(&key.to_string()).then_some(from);
+    let mut since: Option<u64> = held_at(timeline, from)
+        .contains(&key.to_string())
+        .then_some(from);
     for (t, held) in timeline.iter().filter(|(t, _)| *t > from && *t <= to) {
         let down = held.iter().any(|k| k == key);
         match (down, since) {

@@ -57,10 +57,19 @@ fn restarts_a_killed_process_with_backoff_and_stops_cleanly_on_sigterm() {
     let mut sup = supervisor(
         &scratch,
         &run,
-        &["--backoff-base-ms", "400", "--backoff-cap-ms", "5000", "--actuator-args", "--failsafe-brake-ms 300"],
+        &[
+            "--backoff-base-ms",
+            "400",
+            "--backoff-cap-ms",
+            "5000",
+            "--actuator-args",
+            "--failsafe-brake-ms 300",
+        ],
     );
     assert!(
-        wait_for(Duration::from_secs(20), || NAMES.iter().all(|n| read_pid(&run, n).is_some())),
+        wait_for(Duration::from_secs(20), || NAMES
+            .iter()
+            .all(|n| read_pid(&run, n).is_some())),
         "pid files missing:\n{}",
         sup.log_text()
     );
@@ -80,7 +89,8 @@ fn restarts_a_killed_process_with_backoff_and_stops_cleanly_on_sigterm() {
             libc::kill(old, libc::SIGKILL);
         }
         assert!(
-            wait_for(Duration::from_secs(15), || read_pid(&run, "steer-proc").is_some_and(|p| p != old)),
+            wait_for(Duration::from_secs(15), || read_pid(&run, "steer-proc")
+                .is_some_and(|p| p != old)),
             "steer-proc not restarted (round {round}):\n{}",
             sup.log_text()
         );
@@ -116,17 +126,35 @@ fn restarts_a_killed_process_with_backoff_and_stops_cleanly_on_sigterm() {
     // SIGTERM: everything stops, keys released, exit 0.
     let pids: Vec<i32> = NAMES.iter().filter_map(|n| read_pid(&run, n)).collect();
     let t = Instant::now();
-    let status = sup.terminate(Duration::from_secs(15)).expect("supervisor stops on SIGTERM");
-    assert!(status.success(), "supervisor exit {status:?}:\n{}", sup.log_text());
-    report(&scratch, &format!("[supervisor] SIGTERM: stopped everything in {:.2} s", t.elapsed().as_secs_f64()));
+    let status = sup
+        .terminate(Duration::from_secs(15))
+        .expect("supervisor stops on SIGTERM");
+    assert!(
+        status.success(),
+        "supervisor exit {status:?}:\n{}",
+        sup.log_text()
+    );
+    report(
+        &scratch,
+        &format!(
+            "[supervisor] SIGTERM: stopped everything in {:.2} s",
+            t.elapsed().as_secs_f64()
+        ),
+    );
     for pid in pids {
         assert!(!alive(pid), "process {pid} survived the supervisor");
     }
     let keys = read_log(&run.join("keys.jsonl"));
     let tl = held_timeline(&keys);
-    assert_eq!(tl.last().map(|(_, h)| h.clone()).unwrap_or_default(), Vec::<String>::new());
+    assert_eq!(
+        tl.last().map(|(_, h)| h.clone()).unwrap_or_default(),
+        Vec::<String>::new()
+    );
     assert!(keys.iter().any(|l| l["event"] == "release_all"));
-    let end = events(&run).into_iter().find(|e| e["event"] == "end").expect("end event");
+    let end = events(&run)
+        .into_iter()
+        .find(|e| e["event"] == "end")
+        .expect("end event");
     assert_eq!(end["restarts"]["steer-proc"], 2);
 }
 
@@ -143,9 +171,15 @@ fn stops_by_itself_at_duration_and_refuses_bad_flags() {
     let took = t.elapsed().as_secs_f64();
     let out = sup.log_text();
     assert!(status.success(), "exit {status:?}:\n{out}");
-    assert!(took >= 6.0, "stopped after {took:.1} s, before --duration 6");
+    assert!(
+        took >= 6.0,
+        "stopped after {took:.1} s, before --duration 6"
+    );
     assert!(out.contains("dualdrive run: finished"), "{out}");
-    let end = events(&run).into_iter().find(|e| e["event"] == "end").expect("end event");
+    let end = events(&run)
+        .into_iter()
+        .find(|e| e["event"] == "end")
+        .expect("end event");
     assert_eq!(end["outcome"], "finished");
     let started: Vec<i32> = events(&run)
         .iter()
@@ -159,7 +193,10 @@ fn stops_by_itself_at_duration_and_refuses_bad_flags() {
     for n in NAMES {
         assert!(!run.join(format!("{n}.pid")).exists(), "stale {n}.pid");
     }
-    report(&scratch, &format!("[supervisor] --duration 6: finished in {took:.1} s (incl. model loading)"));
+    report(
+        &scratch,
+        &format!("[supervisor] --duration 6: finished in {took:.1} s (incl. model loading)"),
+    );
 
     // Bad flags: a clear message and a non-zero exit.
     let out = Command::new(bin("supervisor"))
@@ -172,4 +209,64 @@ fn stops_by_itself_at_duration_and_refuses_bad_flags() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("needs --source sim"), "{err}");
+}
+
+#[test]
+fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
+    let _serial = serial();
+    let scratch = Scratch::new("supervisor-sim");
+    let run = scratch.path("run");
+    let steer = model("pilotnet_modified.onnx");
+    let brake = model("detector.onnx");
+    // The defaults: --source sim (lockstep) and --output sim; only the length is shortened.
+    let mut sup = spawn(
+        &scratch,
+        "supervisor",
+        &[
+            "--duration",
+            "5",
+            "--run-dir",
+            run.to_str().expect("utf-8"),
+            "--steer-model",
+            steer.to_str().expect("utf-8"),
+            "--brake-model",
+            brake.to_str().expect("utf-8"),
+        ],
+    );
+    let status = sup
+        .wait_exit(Duration::from_secs(150))
+        .unwrap_or_else(|| panic!("the simulator run did not finish:\n{}", sup.log_text()));
+    let out = sup.log_text();
+    assert!(status.success(), "exit {status:?}:\n{out}");
+    let fs: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("frame-server-summary.json")).expect("frame-server summary"),
+    )
+    .expect("json");
+    let s = &fs["source_summary"];
+    assert_eq!(fs["source"], "sim");
+    assert_eq!(s["clock"], "lockstep");
+    assert!(s["world_seconds"].as_f64().unwrap_or(0.0) >= 4.99, "{s}");
+    assert_eq!(s["ticks"].as_u64(), Some(150), "one world tick per answered frame: {s}");
+    assert_eq!(s["lockstep_timeouts"].as_u64(), Some(0), "every frame answered in time: {s}");
+    assert!(s["distance_m"].as_f64().unwrap_or(0.0) > 20.0, "the car moved: {s}");
+    let a: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run.join("actuator-summary.json")).expect("actuator summary"),
+    )
+    .expect("json");
+    assert!(a["steer_commands"].as_u64().unwrap_or(0) >= 150, "{a}");
+    assert!(a["brake_commands"].as_u64().unwrap_or(0) >= 100, "{a}");
+    assert!(run.join("strip.png").exists(), "strip of the drive");
+    assert!(out.contains("autonomy"), "the printed summary: {out}");
+    report(
+        &scratch,
+        &format!(
+            "[supervisor sim] 5 s lockstep drive: {} ticks, {:.0} m, {} interventions, autonomy {:.1}%, {} frames in {:.1} s wall",
+            s["ticks"],
+            s["distance_m"].as_f64().unwrap_or(0.0),
+            s["interventions"],
+            s["autonomy_pct"].as_f64().unwrap_or(0.0),
+            fs["frames_published"],
+            fs["wall_seconds"].as_f64().unwrap_or(0.0)
+        ),
+    );
 }

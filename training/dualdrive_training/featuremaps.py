@@ -29,8 +29,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a best.pt/last.pt from dualdrive-train-steering (default: untrained)")
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--maps", type=int, default=12, help="feature maps shown per condition")
-    p.add_argument("--max-frames", type=int, default=20000,
-                   help="frames to load when looking for one frame per condition")
+    p.add_argument("--max-frames", type=int, default=None,
+                   help="frames to load when looking for one frame per condition (default all)")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="decoded-frame cache of a training run (e.g. training/runs/cache)")
     p.add_argument("--seed", type=int, default=0, help="which frame per condition (random pick)")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
@@ -80,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        ds = D.load_dataset(args.data, max_frames=args.max_frames, show_progress=False)
+        ds = D.load_dataset(args.data, max_frames=args.max_frames, show_progress=False,
+                            cache_dir=args.cache_dir)
         model = build_steering_model(args.model)
         label = "untrained"
         if args.checkpoint:

@@ -77,10 +77,28 @@ class PilotNetModified(nn.Module):
 STEERING_MODELS = {"pilotnet": PilotNet, "pilotnet_modified": PilotNetModified}
 
 
+def init_weights(model: nn.Module, bias: float = 0.01) -> nn.Module:
+    """He (Kaiming) normal init for the ReLU layers and a small positive bias.
+
+    PyTorch's default init (uniform, gain for leaky-ReLU a=sqrt(5)) let the 50- and 10-unit dense
+    layers die on our data (every ReLU off -> a constant output) within the first epoch; with
+    He init and bias 0.01 they stay alive. The output layer gets a small init (bias 0).
+    """
+    layers = [m for m in model.modules() if isinstance(m, (nn.Conv2d, nn.Linear))]
+    for m in layers[:-1]:
+        nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+        if m.bias is not None:
+            nn.init.constant_(m.bias, bias)
+    out = layers[-1]
+    nn.init.normal_(out.weight, std=0.01)
+    nn.init.zeros_(out.bias)
+    return model
+
+
 def build_steering_model(name: str) -> nn.Module:
     """Return a freshly initialised steering model by its ONNX model name."""
     try:
-        return STEERING_MODELS[name]()
+        return init_weights(STEERING_MODELS[name]())
     except KeyError:
         raise ValueError(
             f"unknown steering model {name!r}; expected one of {sorted(STEERING_MODELS)}"

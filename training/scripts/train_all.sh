@@ -15,7 +15,7 @@ common=(--data "$data" --epochs 200 --time-budget-min "$budget" --threads 1 --no
         --cache-dir runs/cache --export-dir ../models)
 for m in pilotnet_modified pilotnet; do
   mkdir -p "runs/$m"
-  lr=2e-3; [ "$m" = pilotnet ] && lr=1e-3
+  lr=1e-3; [ "$m" = pilotnet ] && lr=5e-4
   nohup "$B/dualdrive-train-steering" --model "$m" --out "runs/$m" --lr "$lr" --patience 10 \
     "${common[@]}" > "runs/$m/nohup.log" 2>&1 &
   echo "$m: pid $!"

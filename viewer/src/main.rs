@@ -107,12 +107,22 @@ struct Streams {
 impl Streams {
     fn lines(&self, now: u64) -> Vec<(String, u32)> {
         let pair = |a: (String, bool), b: (String, bool)| {
-            let colour = if a.1 && b.1 { render::TEXT } else { render::WARN };
+            let colour = if a.1 && b.1 {
+                render::TEXT
+            } else {
+                render::WARN
+            };
             (format!("{}  {}", a.0, b.0), colour)
         };
         vec![
-            pair(self.frames.line("FRAMES", now), self.steer.line("STEER", now)),
-            pair(self.brake.line("BRAKE", now), self.actuator.line("ACT", now)),
+            pair(
+                self.frames.line("FRAMES", now),
+                self.steer.line("STEER", now),
+            ),
+            pair(
+                self.brake.line("BRAKE", now),
+                self.actuator.line("ACT", now),
+            ),
         ]
     }
 }
@@ -143,34 +153,61 @@ fn drain(inputs: &Inputs, view: &mut View, streams: &mut Streams) -> Result<bool
         }
     }
     let now = schemas::monotonic_ns();
-    for s in inputs.steer.drain().context("receiving steering")? {
-        if s.version == schemas::SCHEMA_VERSION {
-            streams
-                .steer
-                .on_message(now, Some(s.publish_ns.saturating_sub(s.frame_capture_ns)), 1);
-            view.steer = Some(*s);
-            changed = true;
-        }
+    // One sample at a time (copied, then released): `Inbox::drain` would hold every pending
+    // sample at once and fail with ExceedsMaxBorrows beyond the topic's 2 borrowed samples.
+    for s in copy_all(&inputs.steer).context("receiving steering")? {
+        let latency = s.publish_ns.saturating_sub(s.frame_capture_ns);
+        streams.steer.on_message(now, Some(latency), 1);
+        view.steer = Some(s);
+        changed = true;
     }
-    for b in inputs.brake.drain().context("receiving braking")? {
-        if b.version == schemas::SCHEMA_VERSION {
-            streams
-                .brake
-                .on_message(now, Some(b.publish_ns.saturating_sub(b.frame_capture_ns)), 1);
-            view.brake = Some(*b);
-            changed = true;
-        }
+    for b in copy_all(&inputs.brake).context("receiving braking")? {
+        let latency = b.publish_ns.saturating_sub(b.frame_capture_ns);
+        streams.brake.on_message(now, Some(latency), 1);
+        view.brake = Some(b);
+        changed = true;
     }
-    for a in inputs.actuator.drain().context("receiving actuator state")? {
-        if a.version == schemas::SCHEMA_VERSION {
-            streams
-                .actuator
-                .on_message(now, Some(now.saturating_sub(a.time_ns)), 1);
-            view.actuator = Some(*a);
-            changed = true;
-        }
+    for a in copy_all(&inputs.actuator).context("receiving actuator state")? {
+        let age = now.saturating_sub(a.time_ns);
+        streams.actuator.on_message(now, Some(age), 1);
+        view.actuator = Some(a);
+        changed = true;
     }
     Ok(changed)
+}
+
+/// Messages with a `version` field that can be copied out of shared memory.
+trait Versioned: Copy + std::fmt::Debug + ZeroCopySend + 'static {
+    fn version(&self) -> u32;
+}
+impl Versioned for schemas::SteerCommand {
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+impl Versioned for schemas::BrakeCommand {
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+impl Versioned for schemas::ActuatorState {
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+
+/// Copies every pending message of this schema version, releasing each sample at once.
+fn copy_all<T: Versioned>(inbox: &schemas::Inbox<T>) -> Result<Vec<T>, schemas::ReceiveError> {
+    inbox.clear_wakeups();
+    let mut all = Vec::new();
+    while let Some(sample) = inbox.receive()? {
+        let value = *sample;
+        drop(sample);
+        if value.version() == schemas::SCHEMA_VERSION {
+            all.push(value);
+        }
+    }
+    Ok(all)
 }
 
 /// An animated GIF being written with a fixed palette.
@@ -196,7 +233,9 @@ impl GifRecorder {
             .with_context(|| format!("starting GIF {}", path.display()))?;
         encoder.set_repeat(gif::Repeat::Infinite)?;
         let until = match args.record_seconds {
-            Some(s) if s > 0.0 && s.is_finite() => Some(Instant::now() + Duration::from_secs_f64(s)),
+            Some(s) if s > 0.0 && s.is_finite() => {
+                Some(Instant::now() + Duration::from_secs_f64(s))
+            }
             Some(s) => bail!("--record-seconds {s} must be positive"),
             None => None,
         };
@@ -223,8 +262,13 @@ impl GifRecorder {
             return Ok(false);
         }
         self.next = now + self.interval;
-        let indices: Vec<u8> = canvas.pixels.iter().map(|&p| render::gif_index(p)).collect();
-        let mut frame = gif::Frame::from_indexed_pixels(self.size.0 as u16, self.size.1 as u16, indices, None);
+        let indices: Vec<u8> = canvas
+            .pixels
+            .iter()
+            .map(|&p| render::gif_index(p))
+            .collect();
+        let mut frame =
+            gif::Frame::from_indexed_pixels(self.size.0 as u16, self.size.1 as u16, indices, None);
         frame.delay = (self.interval.as_secs_f64() * 100.0).round().max(1.0) as u16;
         self.encoder
             .write_frame(&frame)
@@ -365,7 +409,11 @@ fn run(args: Args) -> Result<()> {
         }
         if let Some(path) = record_path.take() {
             if view.frame.is_some() {
-                recorder = Some(GifRecorder::new(path, (canvas.width, canvas.height), &args)?);
+                recorder = Some(GifRecorder::new(
+                    path,
+                    (canvas.width, canvas.height),
+                    &args,
+                )?);
             } else {
                 record_path = Some(path); // start with the first frame
             }

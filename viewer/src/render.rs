@@ -3,7 +3,9 @@
 //!
 //! Pure code (no window, no IPC) so tests and `--headless --snapshot` share it with the window.
 
-use schemas::{keys, ActuatorMode, ActuatorState, BrakeCommand, BrakeMode, CommandStatus, SteerCommand};
+use schemas::{
+    keys, ActuatorMode, ActuatorState, BrakeCommand, BrakeMode, CommandStatus, SteerCommand,
+};
 
 use crate::font;
 
@@ -67,10 +69,14 @@ impl std::str::FromStr for Lane {
             return Err(format!("lane {s:?}: {} numbers instead of 6", v.len()));
         }
         if v.iter().any(|x| !(0.0..=1.0).contains(x)) {
-            return Err(format!("lane {s:?}: every value must be a normalised coordinate in [0, 1]"));
+            return Err(format!(
+                "lane {s:?}: every value must be a normalised coordinate in [0, 1]"
+            ));
         }
         if v[0] >= v[3] || v[1] >= v[2] || v[4] >= v[5] {
-            return Err(format!("lane {s:?}: top must be above bottom and left of right"));
+            return Err(format!(
+                "lane {s:?}: top must be above bottom and left of right"
+            ));
         }
         Ok(Lane {
             top_y: v[0],
@@ -94,7 +100,13 @@ pub struct FrameView {
 
 impl FrameView {
     /// Copies gray8 or rgb8 pixels into RGB8.
-    pub fn from_pixels(width: usize, height: usize, format: schemas::PixelFormat, pixels: &[u8], seq: u64) -> Self {
+    pub fn from_pixels(
+        width: usize,
+        height: usize,
+        format: schemas::PixelFormat,
+        pixels: &[u8],
+        seq: u64,
+    ) -> Self {
         let rgb = match format {
             schemas::PixelFormat::Rgb8 => pixels[..width * height * 3].to_vec(),
             schemas::PixelFormat::Gray8 => pixels[..width * height]
@@ -102,7 +114,12 @@ impl FrameView {
                 .flat_map(|&g| [g, g, g])
                 .collect(),
         };
-        Self { width, height, rgb, seq }
+        Self {
+            width,
+            height,
+            rgb,
+            seq,
+        }
     }
 }
 
@@ -164,7 +181,10 @@ impl Layout {
 
     /// Centre pixel of the scaled-up source pixel (x, y).
     pub fn image_pixel(&self, x: usize, y: usize) -> (usize, usize) {
-        (x * self.scale + self.scale / 2, y * self.scale + self.scale / 2)
+        (
+            x * self.scale + self.scale / 2,
+            y * self.scale + self.scale / 2,
+        )
     }
 }
 
@@ -212,7 +232,13 @@ impl Canvas {
     }
 
     /// A line `thickness` pixels wide (square brush), clipped to the canvas.
-    pub fn line(&mut self, (x0, y0): (f32, f32), (x1, y1): (f32, f32), thickness: i64, colour: u32) {
+    pub fn line(
+        &mut self,
+        (x0, y0): (f32, f32),
+        (x1, y1): (f32, f32),
+        thickness: i64,
+        colour: u32,
+    ) {
         let steps = (x1 - x0).abs().max((y1 - y0).abs()).ceil().max(1.0) as i64;
         let half = thickness / 2;
         for i in 0..=steps {
@@ -296,7 +322,10 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
     if let Some(l) = lane {
         let p = |x: f32, y: f32| (x * (iw - 1.0), y * (ih - 1.0));
         let (tl, tr) = (p(l.top_left_x, l.top_y), p(l.top_right_x, l.top_y));
-        let (bl, br) = (p(l.bottom_left_x, l.bottom_y), p(l.bottom_right_x, l.bottom_y));
+        let (bl, br) = (
+            p(l.bottom_left_x, l.bottom_y),
+            p(l.bottom_right_x, l.bottom_y),
+        );
         for (a, b) in [(tl, tr), (tr, br), (br, bl), (bl, tl)] {
             c.line(a, b, 2, LANE);
         }
@@ -312,7 +341,12 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
             let theta = a * std::f32::consts::FRAC_PI_3;
             let len = ih * 0.35;
             let base = (iw / 2.0, ih - 1.0);
-            c.line(base, (base.0 + len * theta.sin(), base.1 - len * theta.cos()), 3, NEEDLE);
+            c.line(
+                base,
+                (base.0 + len * theta.sin(), base.1 - len * theta.cos()),
+                3,
+                NEEDLE,
+            );
             let reach = (a.abs() * (bar.2 / 2) as f32).round() as usize;
             let x0 = if a >= 0.0 { centre_x } else { centre_x - reach };
             c.fill_rect(x0, bar.1, reach, bar.3, BAR_FILL);
@@ -334,7 +368,12 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
     let line = |i: usize| layout.line_y(i);
     match &view.steer {
         Some(s) if s.status == CommandStatus::Valid => c.text(
-            &format!("STEER {:+.3}  INF {:.1}MS  {}", s.angle, s.inference_us as f32 / 1000.0, s.model_name),
+            &format!(
+                "STEER {:+.3}  INF {:.1}MS  {}",
+                s.angle,
+                s.inference_us as f32 / 1000.0,
+                s.model_name
+            ),
             x,
             line(0),
             TEXT,
@@ -347,7 +386,12 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
             let colour = if braking { BRAKE_ON } else { OK };
             let word = if braking { "BRAKE" } else { "NO BRAKE" };
             c.text(
-                &format!("{word} {:.2}  DIST {}  TTC {}", b.brake, fmt_metres(b.nearest_distance_m), fmt_seconds(b.ttc_s)),
+                &format!(
+                    "{word} {:.2}  DIST {}  TTC {}",
+                    b.brake,
+                    fmt_metres(b.nearest_distance_m),
+                    fmt_seconds(b.ttc_s)
+                ),
                 x,
                 line(1),
                 colour,
@@ -357,7 +401,13 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
                 BrakeMode::Geometric => "GEOMETRIC",
             };
             c.text(
-                &format!("CONF {:.2}  DET {}  IN LANE {}  {mode}  INF {:.1}MS", b.confidence, b.detections, b.in_lane, b.inference_us as f32 / 1000.0),
+                &format!(
+                    "CONF {:.2}  DET {}  IN LANE {}  {mode}  INF {:.1}MS",
+                    b.confidence,
+                    b.detections,
+                    b.in_lane,
+                    b.inference_us as f32 / 1000.0
+                ),
                 x,
                 line(2),
                 TEXT,
@@ -376,7 +426,11 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
             };
             let names = keys::names(a.keys_held);
             c.text(
-                &format!("ACTUATOR {}  KEYS {}", a.mode.name(), if names.is_empty() { "-" } else { &names }),
+                &format!(
+                    "ACTUATOR {}  KEYS {}",
+                    a.mode.name(),
+                    if names.is_empty() { "-" } else { &names }
+                ),
                 x,
                 line(3),
                 colour,
@@ -391,13 +445,25 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
 
     // Key caps W A S D space at the right of the actuator line.
     let ky = line(3) - 4;
-    for (i, (bit, label)) in [(keys::W, "W"), (keys::A, "A"), (keys::S, "S"), (keys::D, "D"), (keys::SPACE, "_")]
-        .into_iter()
-        .enumerate()
+    for (i, (bit, label)) in [
+        (keys::W, "W"),
+        (keys::A, "A"),
+        (keys::S, "S"),
+        (keys::D, "D"),
+        (keys::SPACE, "_"),
+    ]
+    .into_iter()
+    .enumerate()
     {
         let kx = layout.keys_x + i * (layout.key_size + 4);
         let on = held & bit != 0;
-        c.fill_rect(kx, ky, layout.key_size, layout.key_size, if on { KEY_HELD } else { KEY_IDLE });
+        c.fill_rect(
+            kx,
+            ky,
+            layout.key_size,
+            layout.key_size,
+            if on { KEY_HELD } else { KEY_IDLE },
+        );
         c.text(label, kx + 6, ky + 4, if on { 0x000000 } else { TEXT });
     }
     c
@@ -443,7 +509,10 @@ mod tests {
 
     #[test]
     fn lane_parses_like_brake_proc_defaults() {
-        assert_eq!("0.45,0.45,0.55,1.0,0.1,0.9".parse::<Lane>(), Ok(Lane::default()));
+        assert_eq!(
+            "0.45,0.45,0.55,1.0,0.1,0.9".parse::<Lane>(),
+            Ok(Lane::default())
+        );
         assert!("0.5,0.4".parse::<Lane>().unwrap_err().contains("2 numbers"));
         assert!("0.9,0.45,0.55,0.5,0.1,0.9".parse::<Lane>().is_err());
         assert!("0.45,0.45,0.55,1.5,0.1,0.9".parse::<Lane>().is_err());
@@ -475,7 +544,8 @@ mod tests {
         // Left lane edge half-way down.
         let lx = ((0.45 + 0.1) / 2.0 * (l.image_w - 1) as f32) as usize;
         let ly = ((0.45 + 1.0) / 2.0 * (l.image_h - 1) as f32) as usize;
-        let near = (lx - 2..=lx + 2).any(|xx| (ly - 2..=ly + 2).any(|yy| c.get(xx, yy) == Some(LANE)));
+        let near =
+            (lx - 2..=lx + 2).any(|xx| (ly - 2..=ly + 2).any(|yy| c.get(xx, yy) == Some(LANE)));
         assert!(near, "no lane pixel near ({lx}, {ly})");
         let centre = l.bar.0 + l.bar.2 / 2;
         assert_eq!(c.get(centre + l.bar.2 / 8, l.bar.1 + 5), Some(BAR_FILL));

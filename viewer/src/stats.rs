@@ -58,7 +58,10 @@ impl StreamStats {
         match self.last_ns {
             None => (format!("{name} --"), false),
             Some(t) if now_ns.saturating_sub(t) > SILENT_NS => (
-                format!("{name} SILENT {:.1}S", now_ns.saturating_sub(t) as f64 / 1e9),
+                format!(
+                    "{name} SILENT {:.1}S",
+                    now_ns.saturating_sub(t) as f64 / 1e9
+                ),
                 false,
             ),
             Some(_) => {

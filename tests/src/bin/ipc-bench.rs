@@ -66,9 +66,18 @@ struct Cli {
     bpp: usize,
     #[arg(long, hide = true)]
     socket: Option<PathBuf>,
+    /// Internal: the subscriber child polls instead of sleeping until woken.
+    #[arg(long, hide = true)]
+    spin: bool,
+    /// Also measure with polling receivers (transport cost without the wake-up). They keep a
+    /// core busy, so on a loaded 2-core machine the scheduler, not the transport, decides them.
+    #[arg(long)]
+    with_polling: bool,
 }
 
 const BENCH_SERVICE: &str = "dualdrive/bench/frames";
+/// Frames sent before the measured ones (connection set-up, page faults, caches).
+const WARMUP: usize = 30;
 
 fn percentile(sorted: &[u64], p: f64) -> u64 {
     if sorted.is_empty() {
@@ -101,7 +110,8 @@ fn e(x: impl std::fmt::Debug) -> anyhow::Error {
 
 struct IoxPorts {
     _node: schemas::IpcNode,
-    pubsub: iceoryx2::service::port_factory::publish_subscribe::PortFactory<schemas::Ipc, Frame, ()>,
+    pubsub:
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<schemas::Ipc, Frame, ()>,
     event: iceoryx2::service::port_factory::event::PortFactory<schemas::Ipc>,
 }
 
@@ -117,7 +127,11 @@ fn iox_open(name: &str) -> Result<IoxPorts> {
         .subscriber_max_borrowed_samples(2)
         .open_or_create()
         .map_err(e)?;
-    let event = node.service_builder(&service).event().open_or_create().map_err(e)?;
+    let event = node
+        .service_builder(&service)
+        .event()
+        .open_or_create()
+        .map_err(e)?;
     Ok(IoxPorts {
         _node: node,
         pubsub,
@@ -132,11 +146,17 @@ fn iox_sub(cli: &Cli) -> Result<()> {
     let listener = ports.event.listener_builder().create().map_err(e)?;
     println!("ready");
     std::io::stdout().flush()?;
-    let mut lat = Vec::with_capacity(cli.samples);
+    let mut lat = Vec::with_capacity(cli.samples + WARMUP);
     let mut sink = 0u64;
     let end = Instant::now() + Duration::from_secs(120);
-    while lat.len() < cli.samples && Instant::now() < end {
-        listener.timed_wait(|_| {}, Duration::from_millis(100)).map_err(e)?;
+    while lat.len() < cli.samples + WARMUP && Instant::now() < end {
+        if cli.spin {
+            let _ = listener.try_wait(|_| {});
+        } else {
+            listener
+                .timed_wait(|_| {}, Duration::from_millis(100))
+                .map_err(e)?;
+        }
         while let Some(sample) = sub.receive().map_err(e)? {
             let now = schemas::monotonic_ns();
             lat.push(now.saturating_sub(sample.capture_ns));
@@ -144,32 +164,54 @@ fn iox_sub(cli: &Cli) -> Result<()> {
             sink = sink.wrapping_add(sample.pixels[0] as u64 + sample.pixels[len - 1] as u64);
         }
     }
-    println!("{}", json!({"lat_ns": lat, "sink": sink}));
+    let measured = lat.split_off(WARMUP.min(lat.len()));
+    println!("{}", json!({"lat_ns": measured, "sink": sink}));
     Ok(())
 }
 
 /// Child: reads `samples` messages (16-byte header + pixels) from the socket.
 fn uds_sub(cli: &Cli) -> Result<()> {
-    let path = cli.socket.as_ref().ok_or_else(|| anyhow!("--socket missing"))?;
-    let mut stream = UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
+    let path = cli
+        .socket
+        .as_ref()
+        .ok_or_else(|| anyhow!("--socket missing"))?;
+    let mut stream =
+        UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
     println!("ready");
     std::io::stdout().flush()?;
     let len = cli.width as usize * cli.height as usize * cli.bpp;
     let mut buf = vec![0u8; 16 + len];
-    let mut lat = Vec::with_capacity(cli.samples);
+    let mut lat = Vec::with_capacity(cli.samples + WARMUP);
     let mut sink = 0u64;
-    while lat.len() < cli.samples {
-        stream.read_exact(&mut buf)?;
+    stream.set_nonblocking(cli.spin)?;
+    while lat.len() < cli.samples + WARMUP {
+        if cli.spin {
+            let mut got = 0;
+            while got < buf.len() {
+                match stream.read(&mut buf[got..]) {
+                    Ok(0) => bail!("socket closed"),
+                    Ok(n) => got += n,
+                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
+                    Err(e) => return Err(e.into()),
+                }
+            }
+        } else {
+            stream.read_exact(&mut buf)?;
+        }
         let now = schemas::monotonic_ns();
         let sent = u64::from_le_bytes(buf[8..16].try_into()?);
         lat.push(now.saturating_sub(sent));
         sink = sink.wrapping_add(buf[16] as u64 + buf[16 + len - 1] as u64);
     }
-    println!("{}", json!({"lat_ns": lat, "sink": sink}));
+    let measured = lat.split_off(WARMUP);
+    println!("{}", json!({"lat_ns": measured, "sink": sink}));
     Ok(())
 }
 
-fn spawn_child(scratch: &Scratch, args: &[String]) -> Result<(Child, BufReader<std::process::ChildStdout>)> {
+fn spawn_child(
+    scratch: &Scratch,
+    args: &[String],
+) -> Result<(Child, BufReader<std::process::ChildStdout>)> {
     let mut child = Command::new(std::env::current_exe()?)
         .args(args)
         .current_dir(&scratch.dir)
@@ -178,7 +220,12 @@ fn spawn_child(scratch: &Scratch, args: &[String]) -> Result<(Child, BufReader<s
         .stderr(Stdio::inherit())
         .spawn()
         .context("spawn the subscriber child")?;
-    let mut out = BufReader::new(child.stdout.take().ok_or_else(|| anyhow!("no child stdout"))?);
+    let mut out = BufReader::new(
+        child
+            .stdout
+            .take()
+            .ok_or_else(|| anyhow!("no child stdout"))?,
+    );
     let mut line = String::new();
     out.read_line(&mut line)?;
     if line.trim() != "ready" {
@@ -187,7 +234,10 @@ fn spawn_child(scratch: &Scratch, args: &[String]) -> Result<(Child, BufReader<s
     Ok((child, out))
 }
 
-fn child_result(mut child: Child, mut out: BufReader<std::process::ChildStdout>) -> Result<Vec<u64>> {
+fn child_result(
+    mut child: Child,
+    mut out: BufReader<std::process::ChildStdout>,
+) -> Result<Vec<u64>> {
     let mut line = String::new();
     out.read_line(&mut line)?;
     child.wait()?;
@@ -200,8 +250,8 @@ fn child_result(mut child: Child, mut out: BufReader<std::process::ChildStdout>)
         .collect())
 }
 
-fn child_args(cli: &Cli, role: &str, w: u32, h: u32, bpp: usize) -> Vec<String> {
-    vec![
+fn child_args(cli: &Cli, role: &str, w: u32, h: u32, bpp: usize, spin: bool) -> Vec<String> {
+    let mut args = vec![
         "--role".into(),
         role.into(),
         "--width".into(),
@@ -212,20 +262,31 @@ fn child_args(cli: &Cli, role: &str, w: u32, h: u32, bpp: usize) -> Vec<String> 
         bpp.to_string(),
         "--samples".into(),
         cli.samples.to_string(),
-    ]
+    ];
+    if spin {
+        args.push("--spin".into());
+    }
+    args
 }
 
-fn hop_iox(cli: &Cli, scratch: &Scratch, w: u32, h: u32, format: PixelFormat) -> Result<Stats> {
+fn hop_iox(
+    cli: &Cli,
+    scratch: &Scratch,
+    w: u32,
+    h: u32,
+    format: PixelFormat,
+    spin: bool,
+) -> Result<Stats> {
     let bpp = format.bytes_per_pixel();
     let ports = iox_open("bench-pub")?;
     let publisher = ports.pubsub.publisher_builder().create().map_err(e)?;
     let notifier = ports.event.notifier_builder().create().map_err(e)?;
-    let (child, out) = spawn_child(scratch, &child_args(cli, "iox-sub", w, h, bpp))?;
+    let (child, out) = spawn_child(scratch, &child_args(cli, "iox-sub", w, h, bpp, spin))?;
     let period = Duration::from_secs_f64(1.0 / cli.rate_hz);
     let len = w as usize * h as usize * bpp;
     let mut next = Instant::now();
     // A few more than the child needs, in case the first ones raced its subscription.
-    for seq in 0..(cli.samples + 50) as u64 {
+    for seq in 0..(cli.samples + WARMUP + 50) as u64 {
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));
         let mut sample = publisher.loan_uninit().map_err(e)?;
@@ -238,7 +299,10 @@ fn hop_iox(cli: &Cli, scratch: &Scratch, w: u32, h: u32, format: PixelFormat) ->
             std::ptr::addr_of_mut!((*frame).width).write(w);
             std::ptr::addr_of_mut!((*frame).height).write(h);
             std::ptr::addr_of_mut!((*frame).seq).write(seq);
-            let px = std::slice::from_raw_parts_mut(std::ptr::addr_of_mut!((*frame).pixels) as *mut u8, len);
+            let px = std::slice::from_raw_parts_mut(
+                std::ptr::addr_of_mut!((*frame).pixels) as *mut u8,
+                len,
+            );
             px.fill(seq as u8);
             // The frame is ready: the hop starts now.
             std::ptr::addr_of_mut!((*frame).capture_ns).write(schemas::monotonic_ns());
@@ -250,12 +314,19 @@ fn hop_iox(cli: &Cli, scratch: &Scratch, w: u32, h: u32, format: PixelFormat) ->
     Ok(stats(child_result(child, out)?))
 }
 
-fn hop_uds(cli: &Cli, scratch: &Scratch, w: u32, h: u32, format: PixelFormat) -> Result<Stats> {
+fn hop_uds(
+    cli: &Cli,
+    scratch: &Scratch,
+    w: u32,
+    h: u32,
+    format: PixelFormat,
+    spin: bool,
+) -> Result<Stats> {
     let bpp = format.bytes_per_pixel();
     let path = scratch.path(&format!("bench-{w}x{h}.sock"));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path).with_context(|| format!("bind {}", path.display()))?;
-    let mut args = child_args(cli, "uds-sub", w, h, bpp);
+    let mut args = child_args(cli, "uds-sub", w, h, bpp, spin);
     args.extend(["--socket".into(), path.display().to_string()]);
     let mut child = Command::new(std::env::current_exe()?)
         .args(&args)
@@ -264,14 +335,19 @@ fn hop_uds(cli: &Cli, scratch: &Scratch, w: u32, h: u32, format: PixelFormat) ->
         .spawn()
         .context("spawn the socket child")?;
     let (mut stream, _) = listener.accept()?;
-    let mut out = BufReader::new(child.stdout.take().ok_or_else(|| anyhow!("no child stdout"))?);
+    let mut out = BufReader::new(
+        child
+            .stdout
+            .take()
+            .ok_or_else(|| anyhow!("no child stdout"))?,
+    );
     let mut line = String::new();
     out.read_line(&mut line)?;
     let len = w as usize * h as usize * bpp;
     let mut buf = vec![0u8; 16 + len];
     let period = Duration::from_secs_f64(1.0 / cli.rate_hz);
     let mut next = Instant::now();
-    for seq in 0..cli.samples as u64 {
+    for seq in 0..(cli.samples + WARMUP) as u64 {
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));
         buf[16..].fill(seq as u8);
@@ -319,6 +395,10 @@ struct ProcRow {
 
 struct E2e {
     stats: Stats,
+    steer: Stats,
+    brake: Stats,
+    inf_steer: Stats,
+    inf_brake: Stats,
     actuator: serde_json::Value,
     rows: Vec<ProcRow>,
     seconds: f64,
@@ -330,35 +410,68 @@ fn e2e(cli: &Cli, scratch: &Scratch) -> Result<E2e> {
     let brake = resolve(&cli.brake_model);
     for m in [&steer, &brake] {
         if !m.exists() {
-            bail!("model {} not found (pass --steer-model/--brake-model, or --skip-e2e)", m.display());
+            bail!(
+                "model {} not found (pass --steer-model/--brake-model, or --skip-e2e)",
+                m.display()
+            );
         }
     }
     let node = schemas::create_node("bench-observer")?;
     let frames_in = schemas::frames(&node)?.subscriber()?;
     let keys_in = schemas::key_state(&node)?.subscriber()?;
     let state_in = schemas::actuator_state(&node)?.subscriber()?;
+    let steer_in = schemas::steering(&node)?.subscriber()?;
+    let brake_in = schemas::braking(&node)?.subscriber()?;
     let summary = scratch.path("actuator-summary.json");
     let spawn = |name: &str, args: Vec<String>| -> Result<Child> {
         let log = std::fs::File::create(scratch.path(&format!("{name}.log")))?;
-        Ok(Command::new(bin(name))
+        Command::new(bin(name))
             .args(args)
             .current_dir(&scratch.dir)
             .env("IOX2_LOG_LEVEL", "Error")
             .stdout(log.try_clone()?)
             .stderr(log)
             .spawn()
-            .with_context(|| format!("start {name}"))?)
+            .with_context(|| format!("start {name}"))
     };
     let mut procs: Vec<(String, Child)> = vec![
         (
             "actuator".into(),
-            spawn("actuator", vec!["--output".into(), "sim".into(), "--summary".into(), summary.display().to_string()])?,
+            spawn(
+                "actuator",
+                vec![
+                    "--output".into(),
+                    "sim".into(),
+                    "--summary".into(),
+                    summary.display().to_string(),
+                ],
+            )?,
         ),
-        ("steer-proc".into(), spawn("steer-proc", vec!["--model".into(), steer.display().to_string()])?),
-        ("brake-proc".into(), spawn("brake-proc", vec!["--model".into(), brake.display().to_string()])?),
+        (
+            "steer-proc".into(),
+            spawn(
+                "steer-proc",
+                vec!["--model".into(), steer.display().to_string()],
+            )?,
+        ),
+        (
+            "brake-proc".into(),
+            spawn(
+                "brake-proc",
+                vec!["--model".into(), brake.display().to_string()],
+            )?,
+        ),
         (
             "frame-server".into(),
-            spawn("frame-server", vec!["--source".into(), "synthetic".into(), "--fps".into(), "30".into()])?,
+            spawn(
+                "frame-server",
+                vec![
+                    "--source".into(),
+                    "synthetic".into(),
+                    "--fps".into(),
+                    "30".into(),
+                ],
+            )?,
         ),
     ];
     let result = (|| -> Result<E2e> {
@@ -377,19 +490,30 @@ fn e2e(cli: &Cli, scratch: &Scratch) -> Result<E2e> {
                 break;
             }
             if Instant::now() > warm_end {
-                bail!("the pipeline never reached normal (see the logs in {})", scratch.dir.display());
+                bail!(
+                    "the pipeline never reached normal (see the logs in {})",
+                    scratch.dir.display()
+                );
             }
             std::thread::sleep(Duration::from_millis(20));
         }
-        let usage0: Vec<Option<(u64, u64)>> = procs.iter().map(|(_, c)| proc_usage(c.id())).collect();
+        let usage0: Vec<Option<(u64, u64)>> =
+            procs.iter().map(|(_, c)| proc_usage(c.id())).collect();
         let self0 = self_usage();
         let t0 = Instant::now();
         let mut capture: std::collections::HashMap<u64, u64> = std::collections::HashMap::new();
         let mut answered: std::collections::HashSet<u64> = std::collections::HashSet::new();
         let mut lat = Vec::new();
+        let (mut lat_steer, mut lat_brake) = (Vec::new(), Vec::new());
+        let (mut seen_steer, mut seen_brake) = (u64::MAX, u64::MAX);
+        let (mut inf_steer, mut inf_brake) = (Vec::new(), Vec::new());
+        let _ = steer_in.drain();
+        let _ = brake_in.drain();
         let mut frames = 0usize;
         while t0.elapsed().as_secs_f64() < cli.e2e_seconds {
-            let _ = frames_in.listener().timed_wait(|_| {}, Duration::from_millis(5));
+            let _ = frames_in
+                .listener()
+                .timed_wait(|_| {}, Duration::from_millis(5));
             while let Some(f) = frames_in.receive()? {
                 capture.insert(f.seq, f.capture_ns);
                 frames += 1;
@@ -401,14 +525,36 @@ fn e2e(cli: &Cli, scratch: &Scratch) -> Result<E2e> {
                     }
                 }
             }
-            let _ = state_in.latest()?;
+            while let Some(c) = steer_in.receive()? {
+                inf_steer.push(c.inference_us as u64 * 1000);
+            }
+            while let Some(c) = brake_in.receive()? {
+                inf_brake.push(c.inference_us as u64 * 1000);
+            }
+            while let Some(st) = state_in.receive()? {
+                if st.last_steer_seq != seen_steer {
+                    seen_steer = st.last_steer_seq;
+                    if let Some(c) = capture.get(&st.last_steer_seq) {
+                        lat_steer.push(st.time_ns.saturating_sub(*c));
+                    }
+                }
+                if st.last_brake_seq != seen_brake {
+                    seen_brake = st.last_brake_seq;
+                    if let Some(c) = capture.get(&st.last_brake_seq) {
+                        lat_brake.push(st.time_ns.saturating_sub(*c));
+                    }
+                }
+            }
         }
         let seconds = t0.elapsed().as_secs_f64();
         let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
         let mut rows = Vec::new();
         for (i, (name, c)) in procs.iter().enumerate() {
             let (Some((t0, _)), Some((t1, hwm))) = (usage0[i], proc_usage(c.id())) else {
-                bail!("{name} is not running any more (see {}/{name}.log)", scratch.dir.display());
+                bail!(
+                    "{name} is not running any more (see {}/{name}.log)",
+                    scratch.dir.display()
+                );
             };
             rows.push(ProcRow {
                 name: name.clone(),
@@ -425,6 +571,10 @@ fn e2e(cli: &Cli, scratch: &Scratch) -> Result<E2e> {
         }
         Ok(E2e {
             stats: stats(lat),
+            steer: stats(lat_steer),
+            brake: stats(lat_brake),
+            inf_steer: stats(inf_steer),
+            inf_brake: stats(inf_brake),
             actuator: json!(null),
             rows,
             seconds,
@@ -471,20 +621,41 @@ fn main() -> Result<()> {
         cli.samples,
         cli.rate_hz
     ));
-    md.push_str("## Per-hop latency\n\n| frame | transport | n | p50 µs | p99 µs | max µs |\n|---|---|---|---|---|---|\n");
+    md.push_str(
+        "Receiver modes: *woken* = the receiver sleeps until woken (iceoryx2 listener, blocking socket read), \
+         as dualdrive's processes run; *polling* = the receiver spins (transport cost without the wake-up).\n\n",
+    );
+    md.push_str("## Per-hop latency\n\n| frame | transport | receiver | n | p50 µs | p99 µs | max µs |\n|---|---|---|---|---|---|---|\n");
+    println!("| frame | transport | receiver | n | p50 µs | p99 µs | max µs |");
     let mut ratios = Vec::new();
-    for (label, w, h, format) in [
-        ("160x120 gray8", 160, 120, PixelFormat::Gray8),
-        ("640x480 rgb8", 640, 480, PixelFormat::Rgb8),
-    ] {
-        let iox = hop_iox(&cli, &scratch, w, h, format)?;
-        let uds = hop_uds(&cli, &scratch, w, h, format)?;
-        for (t, s) in [("iceoryx2", &iox), ("unix socket copy", &uds)] {
-            let row = format!("| {label} | {t} | {} | {:.1} | {:.1} | {:.1} |\n", s.n, s.p50_us, s.p99_us, s.max_us);
-            print!("{row}");
-            md.push_str(&row);
+    let modes: &[bool] = if cli.with_polling {
+        &[false, true]
+    } else {
+        &[false]
+    };
+    for &spin in modes {
+        for (label, w, h, format) in [
+            ("160x120 gray8", 160, 120, PixelFormat::Gray8),
+            ("640x480 rgb8", 640, 480, PixelFormat::Rgb8),
+        ] {
+            let iox = hop_iox(&cli, &scratch, w, h, format, spin)?;
+            let uds = hop_uds(&cli, &scratch, w, h, format, spin)?;
+            let mode = if spin { "polling" } else { "woken" };
+            for (t, s) in [("iceoryx2", &iox), ("unix socket copy", &uds)] {
+                let row = format!(
+                    "| {label} | {t} | {mode} | {} | {:.1} | {:.1} | {:.1} |\n",
+                    s.n, s.p50_us, s.p99_us, s.max_us
+                );
+                print!("{row}");
+                md.push_str(&row);
+            }
+            ratios.push((
+                format!("{label} ({mode})"),
+                uds.p99_us / iox.p99_us.max(1e-3),
+                uds.p50_us / iox.p50_us.max(1e-3),
+                iox.p99_us,
+            ));
         }
-        ratios.push((label, uds.p99_us / iox.p99_us.max(1e-3), uds.p50_us / iox.p50_us.max(1e-3), iox.p99_us));
     }
     md.push('\n');
     for (label, r99, r50, p99) in &ratios {
@@ -507,15 +678,23 @@ fn main() -> Result<()> {
             cli.steer_model.display(), cli.brake_model.display(), r.seconds, r.frames
         ));
         md.push_str("| measure | n | p50 ms | p99 ms | max ms |\n|---|---|---|---|---|\n");
-        let row = format!(
-            "| frame capture → key decision | {} | {:.2} | {:.2} | {:.2} |\n",
-            r.stats.n,
-            r.stats.p50_us / 1e3,
-            r.stats.p99_us / 1e3,
-            r.stats.max_us / 1e3
-        );
-        print!("{row}");
-        md.push_str(&row);
+        for (what, st) in [
+            ("frame capture → steering key decision (A/D)", &r.steer),
+            ("frame capture → braking key decision (space/W)", &r.brake),
+            ("frame capture → decision with both commands (lockstep answer)", &r.stats),
+            ("steer-proc inference (its own count)", &r.inf_steer),
+            ("brake-proc inference (its own count)", &r.inf_brake),
+        ] {
+            let row = format!(
+                "| {what} | {} | {:.2} | {:.2} | {:.2} |\n",
+                st.n,
+                st.p50_us / 1e3,
+                st.p99_us / 1e3,
+                st.max_us / 1e3
+            );
+            print!("{row}");
+            md.push_str(&row);
+        }
         let lat = &r.actuator["latency_capture_to_key_us"];
         if lat.is_object() {
             let line = format!(
@@ -524,10 +703,21 @@ fn main() -> Result<()> {
             );
             md.push_str(&line);
         }
+        let met = |p99: f64| if p99 <= 10_000.0 { "met" } else { "NOT met" };
         let verdict = format!(
-            "\n- frame → key p99 {:.2} ms (target ≤ 10 ms: {})\n",
+            "\n- frame → key p99 (target ≤ 10 ms): steering {:.2} ms ({}), braking {:.2} ms ({}), both {:.2} ms ({}); load average at the end {}\n",
+            r.steer.p99_us / 1e3,
+            met(r.steer.p99_us),
+            r.brake.p99_us / 1e3,
+            met(r.brake.p99_us),
             r.stats.p99_us / 1e3,
-            if r.stats.p99_us <= 10_000.0 { "met" } else { "NOT met" }
+            met(r.stats.p99_us),
+            std::fs::read_to_string("/proc/loadavg")
+                .unwrap_or_default()
+                .split_whitespace()
+                .take(3)
+                .collect::<Vec<_>>()
+                .join(" ")
         );
         print!("{verdict}");
         md.push_str(&verdict);
@@ -543,7 +733,11 @@ fn main() -> Result<()> {
         }
         let v = format!(
             "\n- peak RSS ≤ 50 MB per process: {}\n",
-            if over.is_empty() { "met".to_string() } else { format!("NOT met by {}", over.join(", ")) }
+            if over.is_empty() {
+                "met".to_string()
+            } else {
+                format!("NOT met by {}", over.join(", "))
+            }
         );
         print!("{v}");
         md.push_str(&v);
