@@ -317,6 +317,18 @@ impl Arbiter {
             self.cfg.steer_deadline_ns,
             "steer-proc",
         ) {
+            // steer-proc answered every frame it got: the frames stopped, not steer-proc.
+            let reason = match (self.frame_rx_ns, self.steer_rx_ns) {
+                (Some(f), Some(s))
+                    if f <= s && now_ns.saturating_sub(s) > self.cfg.steer_deadline_ns =>
+                {
+                    format!(
+                        "frames (frame-server) silent for {} ms",
+                        now_ns.saturating_sub(f) / MS
+                    )
+                }
+                _ => reason,
+            };
             return ModeStatus {
                 mode: ActuatorMode::Failsafe,
                 reason,
@@ -712,6 +724,22 @@ mod tests {
         assert_eq!(d.next_release(20 * MS, p), p);
         let idle = Decision::idle(ActuatorMode::Normal);
         assert_eq!(idle.held_at(0, p), 0);
+    }
+
+    #[test]
+    fn frames_stopping_is_blamed_on_the_frames_not_on_steer_proc() {
+        // The last frame and its commands arrive together; then nothing.
+        let t0 = 10 * MS;
+        let mut a = fresh(t0, 0.0, 0.0);
+        a.answered(t0 + 2 * MS);
+        a.on_steer(steer(1, 0.0), t0 + MS);
+        a.update(t0 + 200 * MS);
+        assert_eq!(a.status().mode, ActuatorMode::Failsafe);
+        assert!(
+            a.status().reason.starts_with("frames"),
+            "{}",
+            a.status().reason
+        );
     }
 
     #[test]

@@ -464,7 +464,12 @@ fn run(
             guard.output().decision(now, &decision, held)?;
             tracing::trace!(seq = ?decision.frame_seq, keys = %duty_names(&decision.duty), "decision");
         }
-        if answer || publish || inputs || keys_changed || now.saturating_sub(last_state_ns) >= period {
+        if answer
+            || publish
+            || inputs
+            || keys_changed
+            || now.saturating_sub(last_state_ns) >= period
+        {
             last_state_ns = now;
             let mut state = ActuatorState::new();
             state.mode = arb.status().mode;

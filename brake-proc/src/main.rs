@@ -87,18 +87,19 @@ struct Args {
     #[arg(long, value_delimiter = ',', default_values_t = [0.1, 0.9], allow_negative_numbers = true)]
     lane_bottom_x: Vec<f32>,
 
-    /// Camera height above the road in metres, used when the frame does not carry its camera.
-    #[arg(long, default_value_t = 1.2)]
+    /// Camera height above the road in metres, used when the frame does not carry its camera
+    /// (the defaults are the simulator's hood camera).
+    #[arg(long, default_value_t = 1.35)]
     camera_height_m: f32,
 
     /// Camera downward pitch in degrees (positive looks down), used when the frame does not carry
     /// its camera.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    #[arg(long, default_value_t = 4.0, allow_negative_numbers = true)]
     camera_pitch_deg: f32,
 
     /// Horizontal field of view in degrees (gives the focal length, centred principal point),
     /// used when the frame does not carry its camera.
-    #[arg(long, default_value_t = 70.0)]
+    #[arg(long, default_value_t = 60.0)]
     camera_hfov_deg: f32,
 
     /// Nominal car width in metres, for the box-width distance cross-check.
@@ -115,7 +116,7 @@ struct Args {
     speed_mps: f32,
 
     /// Geometric mode: gap in metres that always means full braking (at standstill).
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 3.0, allow_negative_numbers = true)]
     min_gap_m: f32,
 
     /// Geometric mode: full braking at or below min-gap + speed × this many seconds.
@@ -146,14 +147,15 @@ struct Args {
     #[arg(long, default_value_t = 5.0)]
     summary_secs: f64,
 
-    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries.
-    #[arg(long, default_value_t = 100)]
+    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries
+    /// (1 to 10000).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     tick_ms: u64,
 
     /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
     /// (no iceoryx2).
-    #[arg(long, value_name = "N")]
-    bench: Option<usize>,
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    bench: Option<u64>,
 
     /// Log JSON lines instead of text.
     #[arg(long)]
@@ -296,6 +298,16 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
     );
     positive("car-width-m", args.car_width_m)?;
     positive("ttc-window-s", args.ttc_window_s)?;
+    for (name, v) in [
+        ("min-gap-m", args.min_gap_m),
+        ("headway-full-s", args.headway_full_s),
+        ("ttc-full-s", args.ttc_full_s),
+    ] {
+        anyhow::ensure!(
+            v.is_finite() && v >= 0.0,
+            "--{name} is {v}, expected a finite number of 0 or more"
+        );
+    }
     anyhow::ensure!(
         args.estimate_tolerance >= 1.0,
         "--estimate-tolerance is {}, expected at least 1",
@@ -451,7 +463,7 @@ fn run(args: Args) -> Result<()> {
     let mut detector = load_detector(&args)?;
     let model_name = FixedText::<32>::new(detector.model.name());
 
-    if let Some(runs) = args.bench {
+    if let Some(runs) = args.bench.map(|n| n as usize) {
         let summary = inference::process::bench(&mut detector.model, &mut detector.prep, runs)
             .context("benchmark run failed")?;
         println!(
@@ -481,8 +493,10 @@ fn run(args: Args) -> Result<()> {
     );
 
     let mut stats = Stats::new();
-    let mut summary =
-        (args.summary_secs > 0.0).then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut summary = Duration::try_from_secs_f64(args.summary_secs)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .map(Every::new);
     let mut detections: Vec<Detection> = Vec::with_capacity(256);
     let mut warned = 0u64;
 
@@ -597,6 +611,18 @@ fn process_frame(
     }
     stats.inference.record(command.inference_us);
     command.publish_ns = schemas::monotonic_ns();
+    tracing::debug!(
+        seq = command.frame_seq,
+        status = ?command.status,
+        brake = command.brake,
+        distance_m = command.nearest_distance_m,
+        ttc_s = command.ttc_s,
+        confidence = command.confidence,
+        detections = command.detections,
+        in_lane = command.in_lane,
+        inference_us = command.inference_us,
+        "brake command"
+    );
     command
 }
 
@@ -708,7 +734,15 @@ mod tests {
         // is 96 px wide → width estimate 228.5 × 1.8 / 96 = 4.3 m. They disagree by more than
         // 1.5x, so the nearer one is used.
         let model = detector_file("geometric.onnx", 6.0);
-        let cmd = run_once(&[], &model);
+        let camera = [
+            "--camera-height-m",
+            "1.2",
+            "--camera-pitch-deg",
+            "0",
+            "--camera-hfov-deg",
+            "70",
+        ];
+        let cmd = run_once(&camera, &model);
         assert_eq!(cmd.mode, BrakeMode::Geometric);
         assert!(
             (cmd.nearest_distance_m - 4.28).abs() < 0.05,
@@ -716,7 +750,10 @@ mod tests {
             cmd.nearest_distance_m
         );
         // With a wider tolerance the two are averaged.
-        let cmd = run_once(&["--estimate-tolerance", "2"], &model);
+        let cmd = run_once(
+            &[&camera[..], &["--estimate-tolerance", "2"]].concat(),
+            &model,
+        );
         assert!(
             (cmd.nearest_distance_m - 5.95).abs() < 0.1,
             "{}",
@@ -725,6 +762,37 @@ mod tests {
         assert!(cmd.ttc_s.is_infinite());
         // 15 m/s default speed: full braking below 3 + 7.5 = 10.5 m.
         assert_eq!(cmd.brake, 1.0);
+    }
+
+    #[test]
+    fn the_frames_own_camera_wins_over_the_flags() {
+        let args = Args::try_parse_from(["brake-proc"]).unwrap();
+        let mut frame = rgb_frame(0);
+        let fallback = frame_camera(&frame, &args);
+        assert_eq!((fallback.width_px, fallback.height_px), (320.0, 240.0));
+        assert_eq!(
+            (fallback.cx, fallback.cy, fallback.height_m),
+            (160.0, 120.0, 1.35)
+        );
+        assert!((fallback.fx - 160.0 / 30f32.to_radians().tan()).abs() < 1e-3);
+        frame.camera = schemas::CameraIntrinsics {
+            known: 1,
+            fx: 200.0,
+            fy: 210.0,
+            cx: 150.0,
+            cy: 110.0,
+            height_m: 1.5,
+            pitch_rad: 0.05,
+        };
+        let own = frame_camera(&frame, &args);
+        assert_eq!(
+            (own.fx, own.fy, own.cx, own.cy),
+            (200.0, 210.0, 150.0, 110.0)
+        );
+        assert_eq!((own.height_m, own.pitch_rad), (1.5, 0.05));
+        // Known but unusable (zero focal length): the flags again.
+        frame.camera.fx = 0.0;
+        assert_eq!(frame_camera(&frame, &args), fallback);
     }
 
     #[test]
@@ -767,6 +835,11 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("lane-top-x"));
+        let args = Args::try_parse_from(["brake-proc", "--min-gap-m", "-1"]).unwrap();
+        assert!(check_args(&args)
+            .unwrap_err()
+            .to_string()
+            .contains("min-gap-m"));
         let args = Args::try_parse_from(["brake-proc", "--lane-bottom-x", "0.0,1.0"]).unwrap();
         assert_eq!(check_args(&args).unwrap().0.bottom_right_x, 1.0);
         let args = Args::parse_from([

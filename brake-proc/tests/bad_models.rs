@@ -12,10 +12,26 @@ fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
-fn temp_dir(test: &str) -> PathBuf {
+/// A scratch directory removed when dropped.
+struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn temp_dir(test: &str) -> TempDir {
     let dir = std::env::temp_dir().join(format!("brake-proc-{test}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
+    TempDir(dir)
 }
 
 /// Runs brake-proc on `model`; returns (exit code, stderr). Fails when it runs past 20 s.
@@ -76,7 +92,8 @@ fn missing_file() {
 
 #[test]
 fn empty_file() {
-    let path = temp_dir("empty").join("empty.onnx");
+    let dir = temp_dir("empty");
+    let path = dir.join("empty.onnx");
     std::fs::write(&path, b"").unwrap();
     assert_refused(&path, "empty");
 }
@@ -109,7 +126,8 @@ fn random_bytes() {
             (x >> 7) as u8
         })
         .collect();
-    let path = temp_dir("random").join("random.onnx");
+    let dir = temp_dir("random");
+    let path = dir.join("random.onnx");
     std::fs::write(&path, bytes).unwrap();
     assert_refused(&path, "onnx");
 }

@@ -242,6 +242,8 @@ fn run(cli: &Cli) -> Result<()> {
     let mut unconsumed_since_report = 0u64;
     let mut ended_by = "stopped by signal";
     let mut seq = 0u64;
+    // Frames of the moving scene (the strip's clock: a lockstep warm-up does not count).
+    let mut drive_seq = 0u64;
     while !stop_requested() {
         if cli.frames.is_some_and(|n| published >= n) {
             ended_by = "--frames reached";
@@ -289,15 +291,19 @@ fn run(cli: &Cli) -> Result<()> {
             ego_speed_mps: info.ego_speed_mps,
             camera: info.camera,
         };
-        let keep = strip.as_ref().is_some_and(|s| s.wants(seq));
+        let moving = source.moving();
+        let keep = moving && strip.as_ref().is_some_and(|s| s.wants(drive_seq));
         let receivers = outbox.publish(&header, |pixels| {
             source.fill(pixels);
             if keep {
                 if let Some(s) = strip.as_mut() {
-                    s.keep(seq, pixels);
+                    s.keep(drive_seq, pixels);
                 }
             }
         })?;
+        if moving {
+            drive_seq += 1;
+        }
         published += 1;
         if receivers == 0 {
             unconsumed += 1;

@@ -281,13 +281,20 @@ impl Source for SimSource {
                     tracing::warn!("warm-up timed out ({:?}) without the actuator reaching normal; the world starts anyway", self.opts.warmup);
                 }
             } else {
-                // Models still loading: do not move the world, render the same scene again.
+                // Models still loading: do not move the world, show the same scene again, at
+                // the tick rate (a failsafe actuator answers at once; spinning would starve
+                // the models' start-up on a small machine).
                 self.warmup_frames += 1;
+                std::thread::sleep(Duration::from_secs_f64(self.dt()));
                 return Ok(());
             }
         }
         self.step(Self::input_of(answer.as_ref()));
         Ok(())
+    }
+
+    fn moving(&self) -> bool {
+        self.warmed_up
     }
 
     fn summary(&self) -> serde_json::Value {

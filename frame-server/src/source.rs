@@ -90,6 +90,11 @@ pub trait Source {
     fn published(&mut self, _seq: u64) -> Result<(), SourceError> {
         Ok(())
     }
+    /// Whether the scene moves (false while a lockstep world waits for the models to load); the
+    /// PNG strip only counts moving frames.
+    fn moving(&self) -> bool {
+        true
+    }
     /// A JSON summary of the run for the log and `--summary` (the simulator's drive statistics).
     fn summary(&self) -> serde_json::Value {
         serde_json::json!({})

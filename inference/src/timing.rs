@@ -104,11 +104,18 @@ pub struct Every {
     next: Instant,
 }
 
+/// `now + period`, or about a century ahead when that does not fit an `Instant`.
+fn later(now: Instant, period: Duration) -> Instant {
+    now.checked_add(period)
+        .or_else(|| now.checked_add(Duration::from_secs(3_155_760_000)))
+        .unwrap_or(now)
+}
+
 impl Every {
     pub fn new(period: Duration) -> Self {
         Self {
             period,
-            next: Instant::now() + period,
+            next: later(Instant::now(), period),
         }
     }
 
@@ -118,7 +125,7 @@ impl Every {
         if now < self.next {
             return false;
         }
-        self.next = now + self.period;
+        self.next = later(now, self.period);
         true
     }
 }
@@ -158,5 +165,7 @@ mod tests {
         assert!(e.due());
         let mut slow = Every::new(Duration::from_secs(3600));
         assert!(!slow.due());
+        let mut never = Every::new(Duration::MAX);
+        assert!(!never.due());
     }
 }

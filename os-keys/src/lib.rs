@@ -15,7 +15,7 @@
 //!
 //! [`release_all`]: KeyboardOutput::release_all
 
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, Once, Weak};
 use std::time::{Duration, Instant};
 
@@ -98,6 +98,8 @@ pub enum KeyError {
     BadKeyMap { source_name: String, reason: String },
     #[error("held-keys bits {0:#x} include bits outside W|A|S|D|SPACE (0x1f)")]
     BadBits(u32),
+    #[error("the keyboard output was closed by a process-wide release (panic or signal): no more key presses")]
+    Closed,
     #[error("cannot install the signal handler: {0} (a handler is already set: call os_keys::release_all_registered() from it)")]
     SignalHandler(String),
 }
@@ -170,9 +172,12 @@ struct Shared {
     id: u64,
     display: Option<String>,
     map: KeyMap,
-    /// Bits held right now (updated after every successful event): what an emergency release
-    /// must undo even when the backend is locked by a panicking thread.
+    /// Bits held right now (a press counts from just before it is sent, a release from just
+    /// after it went out): what an emergency release must undo, even while the backend is
+    /// locked by a panicking thread.
     held: AtomicU32,
+    /// Set by the process-wide release: no more presses.
+    closed: AtomicBool,
     backend: Mutex<Backend>,
 }
 
@@ -192,15 +197,26 @@ impl Shared {
                 if !changes {
                     continue;
                 }
+                if press && self.closed.load(Ordering::SeqCst) {
+                    first_error.get_or_insert(KeyError::Closed);
+                    continue;
+                }
+                // A press counts as held *before* it is sent, a release as released only after
+                // it went out: a signal or panic arriving mid-send then releases it anyway
+                // (releasing a key that is not down is harmless).
+                if press {
+                    self.held.fetch_or(bit, Ordering::SeqCst);
+                }
                 match backend.send(key, self.map.get(key), press) {
                     Ok(()) => {
-                        if press {
-                            self.held.fetch_or(bit, Ordering::SeqCst);
-                        } else {
+                        if !press {
                             self.held.fetch_and(!bit, Ordering::SeqCst);
                         }
                     }
                     Err(e) => {
+                        if press {
+                            self.held.fetch_and(!bit, Ordering::SeqCst);
+                        }
                         first_error.get_or_insert(e);
                     }
                 }
@@ -210,20 +226,22 @@ impl Shared {
     }
 
     /// Releases everything, from any thread, even while another holds or poisoned the lock.
-    fn release_everything(&self) -> Result<u32, KeyError> {
-        let held = self.held.load(Ordering::SeqCst);
-        if held == 0 {
-            return Ok(0);
+    /// With `close`, later presses are refused ([`KeyError::Closed`]): the process is exiting.
+    fn release_everything(&self, close: bool) -> Result<u32, KeyError> {
+        if close {
+            self.closed.store(true, Ordering::SeqCst);
         }
         let deadline = Instant::now() + Duration::from_millis(50);
         loop {
             match self.backend.try_lock() {
                 Ok(mut backend) => {
+                    let held = self.held.load(Ordering::SeqCst);
                     self.apply(&mut backend, 0)?;
                     return Ok(held);
                 }
                 Err(std::sync::TryLockError::Poisoned(p)) => {
                     let mut backend = p.into_inner();
+                    let held = self.held.load(Ordering::SeqCst);
                     self.apply(&mut backend, 0)?;
                     return Ok(held);
                 }
@@ -236,6 +254,10 @@ impl Shared {
         // The lock is held by a thread that cannot let go (this very thread panicking inside a
         // send): release through a fresh connection.
         warn!("keyboard output is busy: releasing its keys through a new connection");
+        let held = self.held.load(Ordering::SeqCst);
+        if held == 0 {
+            return Ok(0);
+        }
         let mut fresh = Backend::open(self.display.as_deref())?;
         self.apply(&mut fresh, 0)?;
         Ok(held)
@@ -264,6 +286,7 @@ impl KeyboardOutput {
             display: options.display,
             map: options.map,
             held: AtomicU32::new(0),
+            closed: AtomicBool::new(false),
             backend: Mutex::new(backend),
         });
         let mut reg = registry();
@@ -306,7 +329,7 @@ impl KeyboardOutput {
 
 impl Drop for KeyboardOutput {
     fn drop(&mut self) {
-        match self.shared.release_everything() {
+        match self.shared.release_everything(true) {
             Ok(0) => {}
             Ok(bits) => debug!(keys = %schemas::keys::names(bits), "released on drop"),
             Err(e) => error!(error = %e, "could not release keys on drop"),
@@ -316,23 +339,34 @@ impl Drop for KeyboardOutput {
     }
 }
 
-/// Releases every key held by every live [`KeyboardOutput`] of this process. Safe to call from
-/// a panic hook or from a signal-handling thread (ctrlc); returns how many keys were released.
+/// Releases every key held by every live [`KeyboardOutput`] of this process and closes them
+/// (later presses fail with [`KeyError::Closed`]; releases still work): for a process that is
+/// exiting. Safe to call from a panic hook or from a signal-handling thread (ctrlc), also while
+/// another thread is in the middle of a send; returns how many keys were released.
 pub fn release_all_registered() -> u32 {
-    let outputs: Vec<Arc<Shared>> = match REGISTRY.try_lock() {
-        Ok(reg) => reg.iter().filter_map(Weak::upgrade).collect(),
-        Err(std::sync::TryLockError::Poisoned(p)) => {
-            p.into_inner().iter().filter_map(Weak::upgrade).collect()
-        }
-        Err(std::sync::TryLockError::WouldBlock) => {
+    // try_lock only: the caller may be a panic hook on a thread that holds the registry lock.
+    let mut outputs: Option<Vec<Arc<Shared>>> = None;
+    for _ in 0..20 {
+        match REGISTRY.try_lock() {
+            Ok(reg) => outputs = Some(reg.iter().filter_map(Weak::upgrade).collect()),
+            Err(std::sync::TryLockError::Poisoned(p)) => {
+                outputs = Some(p.into_inner().iter().filter_map(Weak::upgrade).collect())
+            }
             // Held only for a moment by new/drop on another thread.
-            std::thread::sleep(Duration::from_millis(5));
-            registry().iter().filter_map(Weak::upgrade).collect()
+            Err(std::sync::TryLockError::WouldBlock) => {
+                std::thread::sleep(Duration::from_millis(1));
+                continue;
+            }
         }
+        break;
+    }
+    let Some(outputs) = outputs else {
+        error!("keyboard output registry stays locked: cannot release keys");
+        return 0;
     };
     let mut released = 0;
     for shared in outputs {
-        match shared.release_everything() {
+        match shared.release_everything(true) {
             Ok(bits) => released += bits.count_ones(),
             Err(e) => error!(error = %e, "could not release keys"),
         }

@@ -142,6 +142,12 @@ impl OutputSpec {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// Checks the spec against a captured area of `source_w` x `source_h` (see
+    /// [`ScreenSource::source_size`]): non-empty output, crop inside.
+    pub fn check(&self, source_w: u32, source_h: u32) -> Result<(), CaptureError> {
+        convert::effective_crop(self, source_w, source_h).map(|_| ())
+    }
 }
 
 /// Why capturing failed.
@@ -206,9 +212,21 @@ pub trait ScreenSource {
     /// or open; crops in [`OutputSpec`] are relative to it.
     fn source_size(&self) -> (u32, u32);
 
-    /// Grabs the current contents and writes one `spec` frame (exactly `spec.len()` bytes) to
-    /// the start of `out`.
-    fn grab_into(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError>;
+    /// Grabs the current contents into the source's own buffer (the MIT-SHM segment on X11, a
+    /// DIB section on Windows). Take the frame's capture time right after this returns.
+    fn grab(&mut self) -> Result<(), CaptureError>;
+
+    /// Crops, scales and converts the last grab into one `spec` frame: exactly `spec.len()`
+    /// bytes at the start of `out`. Fails only for a spec that does not fit the grab (crop
+    /// outside, empty size) or a short buffer, so a publisher can check the spec with
+    /// [`OutputSpec::check`] first and then convert straight into a loaned sample.
+    fn convert_last(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError>;
+
+    /// [`grab`](Self::grab) then [`convert_last`](Self::convert_last).
+    fn grab_into(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError> {
+        self.grab()?;
+        self.convert_last(out, spec)
+    }
 
     /// A short description for logs ("window 0x400001 \"sim\" via MIT-SHM").
     fn describe(&self) -> String;

@@ -84,6 +84,8 @@ pub struct GdiCapture {
     previous: HGDIOBJ,
     bits: *mut u8,
     dib_size: (u32, u32),
+    /// Size of the last successful grab.
+    grabbed: Option<(u32, u32)>,
     converter: Converter,
 }
 
@@ -116,6 +118,7 @@ impl GdiCapture {
             previous: null_mut(),
             bits: null_mut(),
             dib_size: (0, 0),
+            grabbed: None,
             converter: Converter::new(),
         };
         match target {
@@ -251,7 +254,7 @@ impl ScreenSource for GdiCapture {
         (self.area.width, self.area.height)
     }
 
-    fn grab_into(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError> {
+    fn grab(&mut self) -> Result<(), CaptureError> {
         if !self.hwnd.is_null() {
             self.area = self.client_area()?;
         }
@@ -262,6 +265,7 @@ impl ScreenSource for GdiCapture {
                 reason: "the capture area has zero size".into(),
             });
         }
+        self.grabbed = None;
         // SAFETY: the DC is released below on every path; BitBlt writes w*h*4 bytes into the DIB.
         unsafe {
             let src_dc = GetDC(self.hwnd);
@@ -277,34 +281,36 @@ impl ScreenSource for GdiCapture {
                 } else {
                     (0, 0)
                 };
-                if BitBlt(
-                    self.mem_dc,
-                    0,
-                    0,
-                    w as i32,
-                    h as i32,
-                    src_dc,
-                    sx,
-                    sy,
-                    SRCCOPY | CAPTUREBLT,
-                ) == 0
-                {
+                let rop = SRCCOPY | CAPTUREBLT;
+                if BitBlt(self.mem_dc, 0, 0, w as i32, h as i32, src_dc, sx, sy, rop) == 0 {
                     return Err(last_error("BitBlt"));
                 }
                 Ok(())
             });
             ReleaseDC(self.hwnd, src_dc);
             result?;
-            let data = std::slice::from_raw_parts(self.bits, w as usize * h as usize * 4);
-            let image = SourceImage {
-                data,
-                width: w,
-                height: h,
-                stride: w as usize * 4,
-                layout: PixelLayout::BGRX,
-            };
-            self.converter.convert(&image, out, spec)
         }
+        self.grabbed = Some((w, h));
+        Ok(())
+    }
+
+    fn convert_last(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError> {
+        let (w, h) = self.grabbed.ok_or_else(|| {
+            CaptureError::InvalidSpec("convert_last before the first grab".into())
+        })?;
+        if self.bits.is_null() || self.dib_size != (w, h) {
+            return Err(CaptureError::InvalidSpec("no grabbed image".into()));
+        }
+        // SAFETY: the DIB section holds w*h*4 bytes and lives until free_dib (&mut self).
+        let data = unsafe { std::slice::from_raw_parts(self.bits, w as usize * h as usize * 4) };
+        let image = SourceImage {
+            data,
+            width: w,
+            height: h,
+            stride: w as usize * 4,
+            layout: PixelLayout::BGRX,
+        };
+        self.converter.convert(&image, out, spec)
     }
 
     fn describe(&self) -> String {

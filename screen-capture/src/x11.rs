@@ -402,6 +402,25 @@ impl X11Capture {
 
     /// Grabs the captured area into this capture's buffer (shared memory or the plain reply).
     fn fetch(&mut self) -> Result<Grabbed, CaptureError> {
+        match self.fetch_once() {
+            // The window may have been resized after our last look (its ConfigureNotify not yet
+            // read): GetImage then refuses the old rectangle. Re-read the size and try once more.
+            Err(CaptureError::WindowUnavailable { .. }) if self.window.is_some() => {
+                let geometry = self
+                    .conn
+                    .get_geometry(self.drawable)
+                    .map_err(xerr)?
+                    .reply()
+                    .map_err(|_| CaptureError::WindowGone(self.drawable as u64))?;
+                self.area.width = geometry.width as u32;
+                self.area.height = geometry.height as u32;
+                self.fetch_once()
+            }
+            other => other,
+        }
+    }
+
+    fn fetch_once(&mut self) -> Result<Grabbed, CaptureError> {
         self.process_events()?;
         let area = self.area;
         if area.width == 0 || area.height == 0 {
@@ -497,8 +516,14 @@ impl ScreenSource for X11Capture {
         (self.area.width, self.area.height)
     }
 
-    fn grab_into(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError> {
-        let g = self.fetch()?;
+    fn grab(&mut self) -> Result<(), CaptureError> {
+        self.fetch().map(|_| ())
+    }
+
+    fn convert_last(&mut self, out: &mut [u8], spec: &OutputSpec) -> Result<(), CaptureError> {
+        let g = self.grabbed.ok_or_else(|| {
+            CaptureError::InvalidSpec("convert_last before the first grab".into())
+        })?;
         let image = image_of(g, self.shm.as_ref(), &self.plain);
         self.converter.convert(&image, out, spec)
     }

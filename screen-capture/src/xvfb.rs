@@ -30,7 +30,9 @@ impl Xvfb {
         let child = Command::new("Xvfb")
             .args(["-displayfd", &fds[1].to_string(), "-screen", "0"])
             .arg(format!("{width}x{height}x24"))
-            .args(["-nolisten", "tcp", "-noreset"])
+            // No autorepeat: a key held longer than the repeat delay would otherwise add press
+            // events that tests do not expect.
+            .args(["-nolisten", "tcp", "-noreset", "-r"])
             .stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -80,8 +82,13 @@ impl Xvfb {
         match Self::start(1024, 768) {
             Ok(x) => Some(x),
             Err(e) => {
-                println!("SKIP {test}: no X display could be started: {e}");
-                eprintln!("SKIP {test}: no X display could be started: {e}");
+                // Straight to the stderr handle: the test harness captures print!/eprint!
+                // output of passing tests, and a skip must be seen.
+                use std::io::Write;
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "SKIP {test}: no X display could be started: {e}"
+                );
                 None
             }
         }
@@ -235,6 +242,24 @@ impl TestWindow {
             .map_err(s)?
             .check()
             .map_err(s)
+    }
+
+    /// Resizes the window (the size [`TestWindow::paint_rgb`] expects changes with it).
+    pub fn resize(&mut self, width: u16, height: u16) -> Result<(), String> {
+        use x11rb::protocol::xproto::{ConfigureWindowAux, ConnectionExt};
+        use x11rb::wrapper::ConnectionExt as _;
+        self.conn
+            .configure_window(
+                self.window,
+                &ConfigureWindowAux::new()
+                    .width(width as u32)
+                    .height(height as u32),
+            )
+            .map_err(s)?;
+        self.conn.sync().map_err(s)?;
+        self.width = width;
+        self.height = height;
+        Ok(())
     }
 
     /// Paints `rgb` (width*height*3 bytes, rows top first) into the window and waits until the

@@ -95,6 +95,26 @@ fn window_pattern_comes_back_by_title_and_by_region() {
     let src = (20 * W as usize + 30) * 3;
     assert_eq!(&patch[..30], &expected[src..src + 30]);
 
+    // The publisher's split: grab (fallible), check the spec, convert into the loaned sample.
+    cap.grab().expect("grab");
+    let (sw, sh) = cap.source_size();
+    let full = spec(W as u32, H as u32, PixelFormat::Rgb8);
+    full.check(sw, sh).expect("spec fits");
+    let mut sample = vec![0u8; full.len()];
+    cap.convert_last(&mut sample, &full).expect("convert");
+    assert!(sample == expected);
+    let mut bad = full;
+    bad.crop = Some(Rect {
+        x: 300,
+        y: 0,
+        width: 40,
+        height: 10,
+    });
+    assert!(matches!(
+        bad.check(sw, sh),
+        Err(CaptureError::CropOutside { .. })
+    ));
+
     // Plain GetImage gives the same pixels.
     cap.set_use_shm(false);
     let mut plain = vec![0u8; expected.len()];
@@ -154,6 +174,19 @@ fn window_pattern_comes_back_by_title_and_by_region() {
         ),
         "{e}"
     );
+
+    // A resize is followed without reopening.
+    let mut win = win;
+    win.resize(200, 100).expect("resize");
+    let small_pattern: Vec<u8> = (0..200 * 100 * 3).map(|i| (i % 251) as u8).collect();
+    win.paint_rgb(&small_pattern).expect("paint small");
+    cap.set_use_shm(true);
+    cap.grab().expect("grab after resize");
+    assert_eq!(cap.source_size(), (200, 100));
+    let mut resized = vec![0u8; small_pattern.len()];
+    cap.convert_last(&mut resized, &spec(200, 100, PixelFormat::Rgb8))
+        .expect("convert after resize");
+    assert!(resized == small_pattern, "capture after resize differs");
 
     // Closing the window is reported as such.
     drop(win);

@@ -7,7 +7,7 @@ use crate::condition::{Road, TimeOfDay};
 use crate::ego::Ego;
 use crate::math::{clamp01, smoothstep, v3, V3};
 use crate::raster::{pack, GBuffer, Tri};
-use crate::rng::{ffloor, hash2, value_noise, Rng};
+use crate::rng::{ffloor, hash2, index, value_noise, Rng};
 use crate::road::{RoadNet, Surface, LAMP_HEIGHT};
 use crate::traffic::{Category, Traffic, Vehicle};
 use crate::world::{VehicleTruth, WorldConfig};
@@ -105,7 +105,6 @@ pub struct Renderer {
     lamps: Vec<(f32, f32)>,
     /// The same lamps as (s, d) on the loop.
     lamp_sd: Vec<(f32, f32)>,
-    road_len: f32,
     origin: (f64, f64),
     /// The road's cross-section, copied for the shader.
     section: Section,
@@ -198,7 +197,7 @@ impl Section {
 
     #[inline]
     fn cell(&self, d: f32) -> usize {
-        (((d - self.d0) * SEC_RES).max(0.0) as usize).min(self.surface.len() - 1)
+        index((d - self.d0) * SEC_RES, self.surface.len() - 1)
     }
 
     /// Nearest-cell lookup of the asphalt patch channel (low frequency: steps are invisible).
@@ -317,7 +316,6 @@ impl Renderer {
             seed: cfg.seed,
             lamps: Vec::new(),
             lamp_sd: Vec::new(),
-            road_len: 1.0,
             origin: (0.0, 0.0),
             section: Section::default(),
         }
@@ -377,7 +375,6 @@ impl Renderer {
         // Lamp heads near the camera, in the camera-centred frame, for the light pools.
         self.lamps.clear();
         self.lamp_sd.clear();
-        self.road_len = road.length as f32;
         if self.look.city && self.look.night {
             for l in &road.lamps {
                 let a = road.s_dist(ego.s, l.s);
@@ -388,6 +385,13 @@ impl Renderer {
                     let d = (-(l.head.0 as f64 - hx) * h.sin() + (l.head.1 as f64 - hy) * h.cos())
                         as f32;
                     self.lamp_sd.push((l.s as f32, d));
+                    // Pixels carry wrapped s in [0, length): near the seam, add the lamp's twin.
+                    let len = road.length as f32;
+                    if (l.s as f32) < 40.0 {
+                        self.lamp_sd.push((l.s as f32 + len, d));
+                    } else if (l.s as f32) > len - 40.0 {
+                        self.lamp_sd.push((l.s as f32 - len, d));
+                    }
                     if a < 60.0 {
                         self.lamps.push((
                             (l.head.0 as f64 - origin.0) as f32,
@@ -529,7 +533,6 @@ impl Renderer {
                     put(out, i, gray, sky);
                     continue;
                 };
-                let height = cam_z + pose.down.z * yc + pose.fwd.z * z;
                 let mut albedo;
                 let mut emit = [0.0f32; 3];
                 let mut wet_refl = 0.0f32;
@@ -588,13 +591,15 @@ impl Renderer {
                 }
                 // Lighting: ambient, headlight cone, street-light pools.
                 let mut light = look.ambient;
-                let (head, f) = self.z_lut[((z * Z_LUT_RES) as usize).min(Z_LUT_LEN - 1)];
+                let (head, f) = self.z_lut[index(z * Z_LUT_RES, Z_LUT_LEN - 1)];
                 if look.night {
                     // Low beams: the cone (per column) times the fall-off with depth, cut off
                     // above about 2 m (the road itself is at height 0: no cut-off there).
                     let beam = if mat & ATTR_FLAG != 0 && mat != M_FACADE {
                         1.0
                     } else {
+                        // Height of the point above the road (right has no z component).
+                        let height = cam_z + pose.down.z * yc + pose.fwd.z * z;
                         1.0 - smoothstep(0.9, 2.4, height)
                     };
                     light += head * self.cone[x] * beam;
@@ -668,14 +673,12 @@ impl Renderer {
     #[inline]
     fn lamp_pool(&self, s: f32, d: f32) -> f32 {
         let mut l = 0.0;
+        // Lamps near the loop's seam are listed at both s and s +/- length, so no wrap here.
         for &(ls, ld) in &self.lamp_sd {
-            let mut ds = s - ls;
-            if ds.abs() > 0.5 * self.road_len {
-                ds -= self.road_len * ds.signum();
-            }
+            let ds = s - ls;
             if ds.abs() < 30.0 {
                 let dd = d - ld;
-                l += self.lamp_lut[((ds * ds + dd * dd) as usize).min(LAMP_LUT_LEN - 1)];
+                l += self.lamp_lut[index(ds * ds + dd * dd, LAMP_LUT_LEN - 1)];
             }
         }
         l
@@ -779,13 +782,24 @@ impl Renderer {
 #[inline]
 fn put(out: &mut [u8], i: usize, gray: bool, c: [f32; 3]) {
     if gray {
-        out[i] = (0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]).clamp(0.0, 255.0) as u8;
-    } else {
-        let o = &mut out[i * 3..i * 3 + 3];
-        o[0] = c[0].clamp(0.0, 255.0) as u8;
-        o[1] = c[1].clamp(0.0, 255.0) as u8;
-        o[2] = c[2].clamp(0.0, 255.0) as u8;
+        out[i] = to_u8(0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]);
+    } else if let Some(o) = out.get_mut(i * 3..i * 3 + 3) {
+        o[0] = to_u8(c[0]);
+        o[1] = to_u8(c[1]);
+        o[2] = to_u8(c[2]);
     }
+}
+
+/// Clamps to [0, 255] and converts. `as u8` on a float is a saturating cast with NaN checks,
+/// which costs several instructions per channel in the hottest loop; after the clamp those
+/// checks are moot.
+#[inline]
+#[allow(clippy::manual_clamp)] // `clamp` keeps NaN; `max`/`min` drop it, which the cast relies on
+fn to_u8(x: f32) -> u8 {
+    let y = x.max(0.0).min(255.0);
+    // SAFETY: `max`/`min` return the non-NaN operand, so `y` is finite and within [0, 255],
+    // which `i32` represents exactly.
+    unsafe { y.to_int_unchecked::<i32>() as u8 }
 }
 
 /// Adds light `c * k` to a written pixel, saturating.
@@ -1589,5 +1603,29 @@ impl SceneBuilder {
             mc,
             0,
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pixel_conversion_saturates_and_drops_nan() {
+        assert_eq!(to_u8(f32::NAN), 0);
+        assert_eq!(to_u8(-5.0), 0);
+        assert_eq!(to_u8(300.0), 255);
+        assert_eq!(to_u8(127.9), 127);
+        let mut out = [0u8; 3];
+        put(&mut out, 0, false, [f32::INFINITY, f32::NAN, 10.0]);
+        assert_eq!(out, [255, 0, 10]);
+    }
+
+    #[test]
+    fn a_short_buffer_is_refused_not_a_panic() {
+        let mut w = crate::World::new(WorldConfig::default()).expect("world");
+        let mut small = vec![0u8; 10];
+        w.render(&mut small);
+        assert!(w.try_render(&mut small).is_err());
     }
 }

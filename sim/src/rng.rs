@@ -53,14 +53,40 @@ pub fn hash2(x: i32, y: i32, salt: u32) -> f32 {
 }
 
 /// `floor` without a libm call (the baseline x86-64 target has no SSE4.1 `roundps`).
+/// Below 2^22 in magnitude, adding and removing 1.5 * 2^23 rounds to an integer in two adds
+/// (cheaper than Rust's saturating float-to-int cast); beyond that, floats are integers anyway
+/// or the cast handles them.
 #[inline]
 pub fn ffloor(x: f32) -> f32 {
-    let t = x as i32 as f32;
-    if t > x {
-        t - 1.0
+    const MAGIC: f32 = 12_582_912.0;
+    if x.abs() < 4_194_304.0 {
+        let t = (x + MAGIC) - MAGIC;
+        if t > x {
+            t - 1.0
+        } else {
+            t
+        }
+    } else if x.abs() >= 8_388_608.0 || x.is_nan() {
+        // Already an integer (or not a number).
+        x
     } else {
-        t
+        let t = x as i32 as f32;
+        if t > x {
+            t - 1.0
+        } else {
+            t
+        }
     }
+}
+
+/// `x` clamped to `[0, max]` as an index. Cheaper than `as usize` (which saturates and checks
+/// for NaN) because the clamp already did that work.
+#[inline]
+pub fn index(x: f32, max: usize) -> usize {
+    let y = x.max(0.0).min(max as f32);
+    // SAFETY: `max`/`min` return the non-NaN operand, so `y` is finite, non-negative and at most
+    // `max` (callers pass table lengths far below 2^24, exactly representable in f32).
+    unsafe { y.to_int_unchecked::<u32>() as usize }
 }
 
 /// Smooth value noise in [0, 1) on a unit grid.
@@ -94,6 +120,29 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[test]
+    fn floor_and_index_match_std() {
+        for &x in &[
+            -3.5f32,
+            -3.0,
+            -0.2,
+            0.0,
+            0.7,
+            2.0,
+            1e5 + 0.5,
+            -1e5 - 0.5,
+            5e6,
+            -5e6,
+            1e20,
+        ] {
+            assert_eq!(ffloor(x), x.floor(), "floor({x})");
+        }
+        assert_eq!(index(f32::NAN, 10), 0);
+        assert_eq!(index(-4.0, 10), 0);
+        assert_eq!(index(3.9, 10), 3);
+        assert_eq!(index(1e30, 10), 10);
+    }
+
     #[test]
     fn stream_is_stable_and_in_range() {
         let mut a = Rng::new(7);

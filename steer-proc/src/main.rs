@@ -45,14 +45,15 @@ struct Args {
     #[arg(long, default_value_t = 5.0)]
     summary_secs: f64,
 
-    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries.
-    #[arg(long, default_value_t = 100)]
+    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries
+    /// (1 to 10000).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
     tick_ms: u64,
 
     /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
     /// (no iceoryx2).
-    #[arg(long, value_name = "N")]
-    bench: Option<usize>,
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    bench: Option<u64>,
 
     /// Log JSON lines instead of text.
     #[arg(long)]
@@ -163,7 +164,7 @@ fn run(args: Args) -> Result<()> {
     let mut prep = Preprocessor::new(&model.metadata().input);
     let model_name = FixedText::<32>::new(model.name());
 
-    if let Some(runs) = args.bench {
+    if let Some(runs) = args.bench.map(|n| n as usize) {
         let summary = inference::process::bench(&mut model, &mut prep, runs)
             .context("benchmark run failed")?;
         println!(
@@ -191,8 +192,10 @@ fn run(args: Args) -> Result<()> {
     );
 
     let mut stats = Stats::new();
-    let mut summary =
-        (args.summary_secs > 0.0).then(|| Every::new(Duration::from_secs_f64(args.summary_secs)));
+    let mut summary = Duration::try_from_secs_f64(args.summary_secs)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .map(Every::new);
     let mut warned_frames = 0u64;
 
     run_frame_loop(
@@ -267,7 +270,7 @@ fn process_frame(
             let run = model.run();
             command.inference_us = elapsed_us(started);
             stats.inference.record(command.inference_us);
-            run.map(|()| model.output(0)[0])
+            run.map(|()| model.output(0).first().copied().unwrap_or(f32::NAN))
                 .map_err(anyhow::Error::from)
         }
         Ok(Err(e)) => Err(anyhow::Error::from(e).context(format!("frame {}", frame.seq))),
@@ -295,6 +298,14 @@ fn process_frame(
         }
     }
     command.publish_ns = schemas::monotonic_ns();
+    tracing::debug!(
+        seq = command.frame_seq,
+        status = ?command.status,
+        angle = command.angle,
+        inference_us = command.inference_us,
+        skipped = command.frames_skipped,
+        "steer command"
+    );
     command
 }
 

@@ -12,10 +12,26 @@ fn models() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
-fn temp_dir(test: &str) -> PathBuf {
+/// A scratch directory removed when dropped.
+struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn temp_dir(test: &str) -> TempDir {
     let dir = std::env::temp_dir().join(format!("steer-proc-{test}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
+    TempDir(dir)
 }
 
 /// Runs steer-proc on `model`; returns (exit code, stderr). Fails when it runs past 20 s.
@@ -76,7 +92,8 @@ fn missing_file() {
 
 #[test]
 fn empty_file() {
-    let path = temp_dir("empty").join("empty.onnx");
+    let dir = temp_dir("empty");
+    let path = dir.join("empty.onnx");
     std::fs::write(&path, b"").unwrap();
     assert_refused(&path, "empty");
 }
@@ -109,7 +126,8 @@ fn random_bytes() {
             (x >> 7) as u8
         })
         .collect();
-    let path = temp_dir("random").join("random.onnx");
+    let dir = temp_dir("random");
+    let path = dir.join("random.onnx");
     std::fs::write(&path, bytes).unwrap();
     assert_refused(&path, "onnx");
 }
@@ -142,7 +160,8 @@ fn shipped_models_are_accepted() {
 fn input_shape_disagreeing_with_metadata() {
     let meta = inference::synthetic::steering_metadata("tiny", 120, 160);
     let bytes = inference::synthetic::steering_model(&meta, [1, 1, 66, 200], 1, 1.0, 0.0);
-    let path = temp_dir("input-shape").join("input-shape.onnx");
+    let dir = temp_dir("input-shape");
+    let path = dir.join("input-shape.onnx");
     std::fs::write(&path, bytes).unwrap();
     assert_refused(&path, "shape");
 }
@@ -151,7 +170,8 @@ fn input_shape_disagreeing_with_metadata() {
 fn output_shape_wrong() {
     let meta = inference::synthetic::steering_metadata("tiny", 120, 160);
     let bytes = inference::synthetic::steering_model(&meta, [1, 1, 120, 160], 2, 1.0, 0.0);
-    let path = temp_dir("output-shape").join("output-shape.onnx");
+    let dir = temp_dir("output-shape");
+    let path = dir.join("output-shape.onnx");
     std::fs::write(&path, bytes).unwrap();
     assert_refused(&path, "shape");
 }

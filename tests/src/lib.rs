@@ -88,6 +88,27 @@ fn write_config(dir: &Path) {
 
 static CONFIGURED: OnceLock<()> = OnceLock::new();
 
+/// Removes the scratch directories of earlier runs of `test` whose test process is gone.
+fn remove_stale_scratch(base: &Path, test: &str) {
+    let Some(parent) = base.parent() else { return };
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for entry in entries.flatten() {
+        let name = entry.file_name().to_string_lossy().to_string();
+        let Some(pid) = name
+            .strip_prefix(&format!("{test}-"))
+            .and_then(|p| p.parse::<i32>().ok())
+        else {
+            continue;
+        };
+        // SAFETY: kill with signal 0 only checks whether the process exists.
+        if unsafe { libc::kill(pid, 0) } != 0 {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
 impl Scratch {
     /// A fresh scratch directory under the target dir, named after the test.
     pub fn new(test: &str) -> Self {
@@ -98,6 +119,7 @@ impl Scratch {
             .join("system-tests")
             .join(format!("{test}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&base);
+        remove_stale_scratch(&base, test);
         std::fs::create_dir_all(&base).expect("create the scratch dir");
         write_config(&base);
         CONFIGURED.get_or_init(|| {

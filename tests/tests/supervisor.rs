@@ -218,6 +218,23 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
     let run = scratch.path("run");
     let steer = model("pilotnet_modified.onnx");
     let brake = model("detector.onnx");
+    let drive = |run: &Path, label: &str| {
+        spawn_as(
+            &scratch,
+            label,
+            "supervisor",
+            &[
+                "--duration",
+                "5",
+                "--run-dir",
+                run.to_str().expect("utf-8"),
+                "--steer-model",
+                steer.to_str().expect("utf-8"),
+                "--brake-model",
+                brake.to_str().expect("utf-8"),
+            ],
+        )
+    };
     // The defaults: --source sim (lockstep) and --output sim; only the length is shortened.
     let mut sup = spawn(
         &scratch,
@@ -239,16 +256,28 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
     let out = sup.log_text();
     assert!(status.success(), "exit {status:?}:\n{out}");
     let fs: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(run.join("frame-server-summary.json")).expect("frame-server summary"),
+        &std::fs::read_to_string(run.join("frame-server-summary.json"))
+            .expect("frame-server summary"),
     )
     .expect("json");
     let s = &fs["source_summary"];
     assert_eq!(fs["source"], "sim");
     assert_eq!(s["clock"], "lockstep");
     assert!(s["world_seconds"].as_f64().unwrap_or(0.0) >= 4.99, "{s}");
-    assert_eq!(s["ticks"].as_u64(), Some(150), "one world tick per answered frame: {s}");
-    assert_eq!(s["lockstep_timeouts"].as_u64(), Some(0), "every frame answered in time: {s}");
-    assert!(s["distance_m"].as_f64().unwrap_or(0.0) > 20.0, "the car moved: {s}");
+    assert_eq!(
+        s["ticks"].as_u64(),
+        Some(150),
+        "one world tick per answered frame: {s}"
+    );
+    assert_eq!(
+        s["lockstep_timeouts"].as_u64(),
+        Some(0),
+        "every frame answered in time: {s}"
+    );
+    assert!(
+        s["distance_m"].as_f64().unwrap_or(0.0) > 20.0,
+        "the car moved: {s}"
+    );
     let a: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(run.join("actuator-summary.json")).expect("actuator summary"),
     )
@@ -257,10 +286,34 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
     assert!(a["brake_commands"].as_u64().unwrap_or(0) >= 100, "{a}");
     assert!(run.join("strip.png").exists(), "strip of the drive");
     assert!(out.contains("autonomy"), "the printed summary: {out}");
+    // Lockstep is deterministic: the same seed drives the same way, however long the models
+    // took to load.
+    let run2 = scratch.path("run2");
+    let mut again = drive(&run2, "supervisor-2");
+    let status = again
+        .wait_exit(Duration::from_secs(150))
+        .expect("second run finishes");
+    assert!(status.success(), "{}", again.log_text());
+    let fs2: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(run2.join("frame-server-summary.json")).expect("summary"),
+    )
+    .expect("json");
+    assert_eq!(
+        fs2["source_summary"]["distance_m"], s["distance_m"],
+        "same drive twice"
+    );
+    assert_eq!(fs2["source_summary"]["interventions"], s["interventions"]);
+    assert!(
+        std::fs::read(run2.join("strip.png")).expect("strip")
+            == std::fs::read(run.join("strip.png")).expect("strip"),
+        "the same frames twice (strip.png differs between {} and {})",
+        run.display(),
+        run2.display()
+    );
     report(
         &scratch,
         &format!(
-            "[supervisor sim] 5 s lockstep drive: {} ticks, {:.0} m, {} interventions, autonomy {:.1}%, {} frames in {:.1} s wall",
+            "[supervisor sim] 5 s lockstep drive (twice, identical): {} ticks, {:.0} m, {} interventions, autonomy {:.1}%, {} frames in {:.1} s wall",
             s["ticks"],
             s["distance_m"].as_f64().unwrap_or(0.0),
             s["interventions"],

@@ -364,7 +364,9 @@ fn run(args: Args) -> Result<()> {
     let mut frames_seen = 0u64;
     let started = Instant::now();
     let frame_interval = Duration::from_secs_f64(1.0 / args.fps);
-    let mut last_draw = Instant::now() - frame_interval;
+    let mut last_draw = Instant::now()
+        .checked_sub(frame_interval)
+        .unwrap_or_else(Instant::now);
     let mut dirty = true;
 
     if !args.headless {

@@ -18,9 +18,24 @@ fn pixel(img: &image::RgbImage, (x, y): (usize, usize)) -> u32 {
     (p[0] as u32) << 16 | (p[1] as u32) << 8 | p[2] as u32
 }
 
-/// Runs the viewer with `args` while publishing a known frame, steering +0.5, full braking and
-/// W+D held every 40 ms, until the viewer exits.
-fn run_viewer_with_stack(args: &[&std::ffi::OsStr]) -> std::process::ExitStatus {
+/// Kills the viewer if a test fails while it runs.
+struct Viewer(std::process::Child);
+
+impl Drop for Viewer {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Runs the viewer with `args` (on X `display` when given) while publishing a known frame,
+/// steering +0.5, full braking and W+D held every 40 ms, until the viewer exits. Once `done()`
+/// says so, the viewer gets SIGINT. Returns the exit status and the viewer's stderr.
+fn run_viewer_with_stack(
+    args: &[&std::ffi::OsStr],
+    display: Option<&str>,
+    mut done: impl FnMut() -> bool,
+) -> (std::process::ExitStatus, String) {
     // The topics are process-wide names: one publishing test at a time.
     static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
@@ -42,12 +57,23 @@ fn run_viewer_with_stack(args: &[&std::ffi::OsStr]) -> std::process::ExitStatus 
         .publisher()
         .expect("state publisher");
 
-    let mut child = Command::new(env!("CARGO_BIN_EXE_viewer"))
+    let mut command = Command::new(env!("CARGO_BIN_EXE_viewer"));
+    command
         .args(args)
         .env("IOX2_LOG_LEVEL", "Error")
         .stdout(Stdio::null())
-        .spawn()
-        .expect("start viewer");
+        .stderr(Stdio::piped());
+    if let Some(d) = display {
+        command.env("DISPLAY", d);
+    }
+    let mut child = Viewer(command.spawn().expect("start viewer"));
+    let mut stderr = child.0.stderr.take().expect("stderr pipe");
+    let log = std::thread::spawn(move || {
+        let mut text = String::new();
+        let _ = std::io::Read::read_to_string(&mut stderr, &mut text);
+        text
+    });
+    let mut interrupted = false;
     let mut pixels = vec![100u8; W * H];
     for y in 20..30 {
         for x in 20..30 {
@@ -57,8 +83,13 @@ fn run_viewer_with_stack(args: &[&std::ffi::OsStr]) -> std::process::ExitStatus 
     let deadline = Instant::now() + Duration::from_secs(25);
     let mut seq = 0u64;
     let status = loop {
-        if let Some(status) = child.try_wait().expect("viewer status") {
+        if let Some(status) = child.0.try_wait().expect("viewer status") {
             break status;
+        }
+        if !interrupted && done() {
+            // SAFETY: kill(2) on our own child.
+            unsafe { libc::kill(child.0.id() as i32, libc::SIGINT) };
+            interrupted = true;
         }
         assert!(Instant::now() < deadline, "viewer did not finish");
         let now = schemas::monotonic_ns();
@@ -97,7 +128,7 @@ fn run_viewer_with_stack(args: &[&std::ffi::OsStr]) -> std::process::ExitStatus 
         seq += 1;
         std::thread::sleep(Duration::from_millis(40));
     };
-    status
+    (status, log.join().unwrap_or_default())
 }
 
 #[test]
@@ -105,17 +136,21 @@ fn headless_snapshot_shows_frame_and_overlay() {
     let dir = std::env::temp_dir().join(format!("viewer-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let png = dir.join("overlay.png");
-    let status = run_viewer_with_stack(&[
-        "--headless".as_ref(),
-        "--snapshot".as_ref(),
-        png.as_os_str(),
-        "--frames".as_ref(),
-        "3".as_ref(),
-        "--scale".as_ref(),
-        "2".as_ref(),
-        "--timeout-s".as_ref(),
-        "20".as_ref(),
-    ]);
+    let (status, _) = run_viewer_with_stack(
+        &[
+            "--headless".as_ref(),
+            "--snapshot".as_ref(),
+            png.as_os_str(),
+            "--frames".as_ref(),
+            "3".as_ref(),
+            "--scale".as_ref(),
+            "2".as_ref(),
+            "--timeout-s".as_ref(),
+            "20".as_ref(),
+        ],
+        None,
+        || false,
+    );
     assert!(status.success(), "viewer exited with {status}");
 
     let img = image::open(&png).expect("snapshot PNG").to_rgb8();
@@ -165,17 +200,21 @@ fn headless_record_writes_an_animated_gif() {
     let dir = std::env::temp_dir().join(format!("viewer-gif-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let gif_path = dir.join("drive.gif");
-    let status = run_viewer_with_stack(&[
-        "--headless".as_ref(),
-        "--record".as_ref(),
-        gif_path.as_os_str(),
-        "--record-frames".as_ref(),
-        "3".as_ref(),
-        "--gif-fps".as_ref(),
-        "20".as_ref(),
-        "--scale".as_ref(),
-        "2".as_ref(),
-    ]);
+    let (status, _) = run_viewer_with_stack(
+        &[
+            "--headless".as_ref(),
+            "--record".as_ref(),
+            gif_path.as_os_str(),
+            "--record-frames".as_ref(),
+            "3".as_ref(),
+            "--gif-fps".as_ref(),
+            "20".as_ref(),
+            "--scale".as_ref(),
+            "2".as_ref(),
+        ],
+        None,
+        || false,
+    );
     assert!(status.success(), "viewer exited with {status}");
     let mut options = gif::DecodeOptions::new();
     options.set_color_output(gif::ColorOutput::RGBA);
@@ -195,6 +234,60 @@ fn headless_record_writes_an_animated_gif() {
     // By the last frame the brake command has arrived: the red border in the top-left corner.
     assert_eq!(corners.last(), Some(&[255, 51, 51]), "{corners:?}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn window_shows_the_overlay_under_xvfb() {
+    use screen_capture::{x11::X11Capture, OutputSpec, ScaleFilter, ScreenSource, Target};
+    let Some(xvfb) =
+        screen_capture::xvfb::Xvfb::start_or_skip("window_shows_the_overlay_under_xvfb")
+    else {
+        return;
+    };
+    let d = xvfb.display().to_string();
+    let l = Layout::new(W, H, 2);
+    let mut seen = None;
+    let (status, log) =
+        run_viewer_with_stack(&["--scale".as_ref(), "2".as_ref()], Some(&d), || {
+            let Ok(mut cap) =
+                X11Capture::open(Some(&d), &Target::Window("dualdrive viewer".into()))
+            else {
+                return false;
+            };
+            let (w, h) = cap.source_size();
+            let spec = OutputSpec {
+                width: w,
+                height: h,
+                format: PixelFormat::Rgb8,
+                crop: None,
+                filter: ScaleFilter::Area,
+            };
+            let mut rgb = vec![0u8; spec.len()];
+            if cap.grab_into(&mut rgb, &spec).is_err() {
+                return false;
+            }
+            let at = |(x, y): (usize, usize)| {
+                let i = (y * w as usize + x) * 3;
+                (rgb[i] as u32) << 16 | (rgb[i + 1] as u32) << 8 | rgb[i + 2] as u32
+            };
+            let ok = (w as usize, h as usize) == (l.width, l.height)
+                && at(l.image_pixel(25, 25)) == 0xFAFAFA
+                && at((1, 1)) == render::BRAKE_ON;
+            if ok {
+                seen = Some((w, h));
+            }
+            ok
+        });
+    if !status.success() && log.contains("cannot open a window") {
+        use std::io::Write;
+        let _ = writeln!(
+            std::io::stderr(),
+            "SKIP window_shows_the_overlay_under_xvfb: minifb cannot open a window (libX11/libXcursor missing?): {log}"
+        );
+        return;
+    }
+    assert!(status.success(), "viewer exited with {status}: {log}");
+    assert_eq!(seen, Some((l.width as u32, l.height as u32)), "{log}");
 }
 
 #[test]

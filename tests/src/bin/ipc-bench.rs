@@ -623,7 +623,9 @@ fn main() -> Result<()> {
     ));
     md.push_str(
         "Receiver modes: *woken* = the receiver sleeps until woken (iceoryx2 listener, blocking socket read), \
-         as dualdrive's processes run; *polling* = the receiver spins (transport cost without the wake-up).\n\n",
+         as dualdrive's processes run; *polling* (only with --with-polling) = the receiver spins \
+         (transport cost without the wake-up). On a loaded 2-core machine the p99 tails are the \
+         scheduler's; the p50 ratio is the steadier comparison.\n\n",
     );
     md.push_str("## Per-hop latency\n\n| frame | transport | receiver | n | p50 µs | p99 µs | max µs |\n|---|---|---|---|---|---|---|\n");
     println!("| frame | transport | receiver | n | p50 µs | p99 µs | max µs |");
@@ -681,7 +683,10 @@ fn main() -> Result<()> {
         for (what, st) in [
             ("frame capture → steering key decision (A/D)", &r.steer),
             ("frame capture → braking key decision (space/W)", &r.brake),
-            ("frame capture → decision with both commands (lockstep answer)", &r.stats),
+            (
+                "frame capture → decision with both commands (lockstep answer)",
+                &r.stats,
+            ),
             ("steer-proc inference (its own count)", &r.inf_steer),
             ("brake-proc inference (its own count)", &r.inf_brake),
         ] {
