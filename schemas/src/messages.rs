@@ -91,7 +91,9 @@ pub struct Frame {
     pub height: u32,
     /// Strictly increasing per frame-server run, starting at 0.
     pub seq: u64,
-    /// When the frame was captured (rendered, grabbed, read), [`crate::monotonic_ns`].
+    /// When capture of the frame began (before it was rendered, grabbed or read), in
+    /// [`crate::monotonic_ns`]: latencies measured from here include the capture itself, as a
+    /// camera's exposure-to-decision latency would.
     pub capture_ns: u64,
     /// World time of the frame for the simulator (lockstep clock), else equal to capture time.
     pub world_ns: u64,

@@ -6,7 +6,6 @@
 //! peer dies.
 
 use std::fmt::Debug;
-use std::time::Duration;
 
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -90,7 +89,8 @@ const FRAME_QOS: Qos = Qos {
 const COMMAND_QOS: Qos = Qos {
     buffer: 16,
     max_subscribers: 8,
-    max_publishers: 2,
+    // Room for a restarted publisher (and a bench or test) next to a dead one not yet cleaned.
+    max_publishers: 4,
     borrowed: 2,
 };
 
@@ -369,56 +369,19 @@ impl<T: Debug + ZeroCopySend + 'static> Inbox<T> {
         }
         Ok(newest.map(|sample| Latest { sample, skipped }))
     }
+}
 
-    /// Drains everything pending, in order.
-    pub fn drain(&self) -> Result<Vec<Sample<Ipc, T, ()>>, ReceiveError> {
+impl<T: Debug + ZeroCopySend + Copy + 'static> Inbox<T> {
+    /// Drains everything pending, in order, as copies: a subscriber may borrow only a couple of
+    /// samples at a time, so holding every pending sample would fail under a burst.
+    pub fn drain(&self) -> Result<Vec<T>, ReceiveError> {
         self.clear_wakeups();
         let mut all = Vec::new();
         while let Some(sample) = self.receive()? {
-            all.push(sample);
+            all.push(*sample);
         }
         Ok(all)
     }
-}
-
-/// A WaitSet for a process's inputs: wakes on any attached listener or after `timeout`, whichever
-/// comes first. Thin helper so every process waits the same way.
-pub fn wait_any<T: Debug + ZeroCopySend + 'static>(
-    inboxes: &[&Inbox<T>],
-    timeout: Duration,
-) -> Result<bool, ReceiveError> {
-    let waitset = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(|e| ReceiveError {
-            service: "waitset".to_string(),
-            detail: format!("{e:?}"),
-        })?;
-    let mut guards = Vec::with_capacity(inboxes.len());
-    for inbox in inboxes {
-        guards.push(
-            waitset
-                .attach_notification(inbox.listener())
-                .map_err(|e| ReceiveError {
-                    service: inbox.name.to_string(),
-                    detail: format!("{e:?}"),
-                })?,
-        );
-    }
-    let mut woke = false;
-    waitset
-        .wait_and_process_once_with_timeout(
-            |_| {
-                woke = true;
-                CallbackProgression::Stop
-            },
-            timeout,
-        )
-        .map_err(|e| ReceiveError {
-            service: "waitset".to_string(),
-            detail: format!("{e:?}"),
-        })?;
-    Ok(woke)
 }
 
 #[cfg(test)]
@@ -472,5 +435,20 @@ mod tests {
             outbox.publish(&oversize, |_| {}),
             Err(PublishError::Frame(_))
         ));
+    }
+
+    #[test]
+    fn drain_returns_a_burst_larger_than_the_borrow_limit() {
+        let node = create_node(&unique("schemas-drain")).expect("node");
+        let topic = steering(&node).expect("steering topic");
+        let inbox = topic.subscriber().expect("subscriber");
+        let outbox = topic.publisher().expect("publisher");
+        for seq in 0..10u64 {
+            let mut cmd = SteerCommand::new();
+            cmd.frame_seq = seq;
+            outbox.send(cmd).expect("send");
+        }
+        let got: Vec<u64> = inbox.drain().expect("drain").iter().map(|c| c.frame_seq).collect();
+        assert_eq!(got, (0..10).collect::<Vec<_>>());
     }
 }
