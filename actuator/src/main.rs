@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use actuator::arbiter::{is_valid, Arbiter, ArbiterConfig, BrakeInput, Decision, SteerInput};
 use actuator::output::{
-    duty_names, KeyOutput, LogOutput, OutputError, ReleaseGuard, SimOutput, Tee,
+    duty_names, KeyOutput, KeyboardOutput, LogOutput, OutputError, ReleaseGuard, SimOutput, Tee,
 };
 use anyhow::{anyhow, Context, Result};
 use clap::{Parser, ValueEnum};
@@ -24,7 +24,8 @@ enum OutputKind {
     Log,
     /// Publish the key state over iceoryx2 for dualdrive's simulator (frame-server --source sim).
     Sim,
-    /// Real OS key events (not built yet: its own issue).
+    /// Real OS key events for W/A/S/D/space (XTest on X11, hardware scancodes on Windows), to
+    /// the focused window; see --key-map. Released on every exit path.
     Keyboard,
 }
 
@@ -41,6 +42,14 @@ struct Cli {
     /// Where the keys go.
     #[arg(long, value_enum, default_value = "log")]
     output: OutputKind,
+    /// `--output keyboard`: which OS key each of w, a, s, d, space sends: an inline map
+    /// (`w=Up,a=Left,s=Down,d=Right,space=space`; keys not named keep their default) or a file
+    /// (JSON, or `w = "up"` lines). Default: the W/A/S/D/space keys.
+    #[arg(long)]
+    key_map: Option<String>,
+    /// `--output keyboard`: X11 display to send key events to (default: $DISPLAY).
+    #[arg(long)]
+    display: Option<String>,
     /// File for the `log` output's JSON lines (default: stdout).
     #[arg(long)]
     log_file: Option<PathBuf>,
@@ -151,11 +160,22 @@ fn build_output(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn KeyOutput>
         })),
         OutputKind::Sim => outputs.push(Box::new(SimOutput::new(node)?)),
         OutputKind::Keyboard => {
-            return Err(OutputError::Unavailable(
-                "keyboard".into(),
-                "real OS key events are a separate issue; use --output log or --output sim".into(),
-            )
-            .into())
+            let map = match &cli.key_map {
+                Some(arg) => os_keys::KeyMap::load(arg)
+                    .map_err(OutputError::from)
+                    .with_context(|| format!("invalid --key-map {arg:?}"))?,
+                None => os_keys::KeyMap::default(),
+            };
+            // Named explicitly, so a connection error says which display it tried.
+            let display = cli
+                .display
+                .clone()
+                .or_else(|| std::env::var("DISPLAY").ok());
+            let kb = KeyboardOutput::new(display, map)?;
+            // A panic anywhere releases the keys before the default hook runs.
+            os_keys::install_panic_hook();
+            tracing::info!(map = %kb.map(), "keyboard output: real OS key events");
+            outputs.push(Box::new(kb));
         }
     }
     if let Some(path) = &cli.key_log {
@@ -521,12 +541,44 @@ fn main() {
 }
 
 fn start(cli: &Cli) -> Result<()> {
+    if cli.output != OutputKind::Keyboard && (cli.key_map.is_some() || cli.display.is_some()) {
+        return Err(anyhow!("--key-map and --display are for --output keyboard"));
+    }
     let stop = Arc::new(AtomicBool::new(false));
+    let done = Arc::new(AtomicBool::new(false));
     {
         let stop = stop.clone();
-        ctrlc::set_handler(move || stop.store(true, Ordering::Relaxed))
-            .context("cannot install the SIGINT/SIGTERM handler")?;
+        let done = done.clone();
+        ctrlc::set_handler(move || {
+            stop.store(true, Ordering::Relaxed);
+            // The main loop notices within a tick and releases through the guard. Should it be
+            // stuck, release real OS keys from here and exit anyway: a key never stays held.
+            let deadline = std::time::Instant::now() + Duration::from_millis(3000);
+            while std::time::Instant::now() < deadline {
+                if done.load(Ordering::Relaxed) {
+                    return;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            let n = os_keys::release_all_registered();
+            eprintln!("actuator: main loop did not stop after the signal; released {n} key(s)");
+            std::process::exit(130);
+        })
+        .context("cannot install the SIGINT/SIGTERM handler")?;
     }
+    let result = start_inner(cli, &stop);
+    // Whatever happened above, no real OS key of this process stays down (no-op for the log
+    // and sim outputs, and after the guard's release).
+    let n = os_keys::release_all_registered();
+    if n > 0 {
+        tracing::warn!("released {n} key(s) still held at exit");
+    }
+    done.store(true, Ordering::Relaxed);
+    result
+}
+
+fn start_inner(cli: &Cli, stop: &Arc<AtomicBool>) -> Result<()> {
+    let stop = stop.clone();
     cli.arbiter_config()?;
     let node = schemas::create_node(&cli.node_name)?;
     let mut guard = ReleaseGuard::new(build_output(cli, &node).context("cannot open the output")?);

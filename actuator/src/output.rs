@@ -1,6 +1,6 @@
 //! Output backends: where the held keys go. `log` writes JSON lines, `sim` publishes
-//! [`schemas::KeyState`] for the simulated world; a `keyboard` backend (real OS key events) plugs
-//! in behind the same trait. [`ReleaseGuard`] releases every key on every exit path.
+//! [`schemas::KeyState`] for the simulated world, `keyboard` sends real OS key events through
+//! [`os_keys`] (XTest on X11, scancodes on Windows). [`ReleaseGuard`] releases every key on every exit path.
 
 use std::io::Write;
 
@@ -22,6 +22,8 @@ pub enum OutputError {
     Open(#[from] schemas::OpenError),
     #[error("output {0:?} is not available in this build: {1}")]
     Unavailable(String, String),
+    #[error("keyboard output")]
+    Keyboard(#[from] os_keys::KeyError),
 }
 
 /// A place key presses go. Every call carries the monotonic time it happened at.
@@ -205,6 +207,45 @@ impl KeyOutput for SimOutput {
         state.throttle = 0.0;
         state.brake = 0.0;
         self.outbox.send(state)?;
+        Ok(())
+    }
+}
+
+/// Real OS key events ([`os_keys::KeyboardOutput`]): only transitions are sent, and the OS has
+/// them when [`KeyOutput::set_keys`] returns. Dropping it releases what it holds, and
+/// [`os_keys::release_all_registered`] (panic hook, signal path) reaches it from any thread.
+pub struct KeyboardOutput {
+    kb: os_keys::KeyboardOutput,
+}
+
+impl KeyboardOutput {
+    /// Connects to `display` (`None` = `$DISPLAY`) with `map`.
+    pub fn new(display: Option<String>, map: os_keys::KeyMap) -> Result<Self, OutputError> {
+        let kb = os_keys::KeyboardOutput::new(os_keys::KeyboardOptions { display, map })?;
+        Ok(Self { kb })
+    }
+
+    /// The key map in use.
+    pub fn map(&self) -> &os_keys::KeyMap {
+        self.kb.map()
+    }
+}
+
+impl KeyOutput for KeyboardOutput {
+    fn name(&self) -> &'static str {
+        "keyboard"
+    }
+
+    fn set_keys(&mut self, _now_ns: u64, _before: u32, after: u32) -> Result<(), OutputError> {
+        Ok(self.kb.set_held(after)?)
+    }
+
+    fn release_all(&mut self, _now_ns: u64, _held: u32, why: &str) -> Result<(), OutputError> {
+        let was = self.kb.held();
+        self.kb.release_all()?;
+        if was != 0 {
+            tracing::debug!(keys = %keys::names(was), why, "keyboard keys released");
+        }
         Ok(())
     }
 }

@@ -1,5 +1,5 @@
-//! frame-server: captures frames from a source (synthetic pattern, a recorded dataset, or
-//! dualdrive's simulator) and publishes them over iceoryx2 with loan → fill in place → send.
+//! frame-server: captures frames from a source (synthetic pattern, a recorded dataset,
+//! dualdrive's simulator, or a game window / screen region) and publishes them over iceoryx2 with loan → fill in place → send.
 
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
@@ -20,6 +20,9 @@ enum SourceArg {
     Images,
     /// dualdrive's simulator, closed loop with the actuator's `--output sim`.
     Sim,
+    /// A game window (--window TITLE) or a screen region (--region X,Y,W,H), or the whole
+    /// screen with neither; X11 MIT-SHM capture.
+    Screen,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -34,6 +37,8 @@ enum FormatArg {
 ///   frame-server --source synthetic --fps 30 --duration 10
 ///   frame-server --source images --dir data/drive1 --flat-out
 ///   frame-server --source sim --scene city-night-rain --seed 3 --clock lockstep --summary s.json
+///   frame-server --source screen --window "Grand Theft Auto V" --fps 30
+///   frame-server --source screen --region 0,0,800,600 --width 200 --height 150 --format rgb8
 #[derive(Debug, Parser)]
 #[command(version, about, long_about, verbatim_doc_comment)]
 struct Cli {
@@ -43,14 +48,35 @@ struct Cli {
     /// Dataset directory for `--source images` (dataset.json, labels.csv, frames/*.png).
     #[arg(long)]
     dir: Option<PathBuf>,
-    /// Frames per second: the wall-clock rate (synthetic, images, sim realtime) or the world's
+    /// `--source screen`: capture the top-level window with this title (exact match first,
+    /// else the one window whose title contains it, case-insensitive).
+    #[arg(long, conflicts_with = "region")]
+    window: Option<String>,
+    /// `--source screen`: capture this region of the screen, X,Y,W,H in pixels (e.g.
+    /// 0,0,800,600). Without --window or --region the whole screen is captured.
+    #[arg(long)]
+    region: Option<screen_capture::Rect>,
+    /// `--source screen`: keep only this part of the captured area, X,Y,W,H in pixels of the
+    /// window or region (e.g. to cut off a game's HUD), before scaling to --width x --height.
+    #[arg(long)]
+    crop: Option<screen_capture::Rect>,
+    /// `--source screen`: how to scale to --width x --height: area (mean, the default) or
+    /// bilinear.
+    #[arg(long, default_value = "area")]
+    scale_filter: screen_capture::ScaleFilter,
+    /// `--source screen`: X11 display to capture (default: $DISPLAY).
+    #[arg(long)]
+    display: Option<String>,
+    /// Frames per second: the wall-clock rate (synthetic, images, screen, sim realtime) or the world's
     /// tick rate (sim lockstep). Default 30, or the dataset's recorded rate for images.
     #[arg(long)]
     fps: Option<f64>,
-    /// Publish as fast as possible instead of at --fps / the recorded rate (synthetic, images).
+    /// Publish as fast as possible instead of at --fps / the recorded rate (synthetic, images,
+    /// screen).
     #[arg(long)]
     flat_out: bool,
-    /// Frame size and format (images: the size must match the dataset, gray↔rgb is converted).
+    /// Frame size and format (images: the size must match the dataset, gray↔rgb is converted;
+    /// screen: the captured window/region, after --crop, is scaled to it). Default 160x120 gray8.
     #[arg(long)]
     width: Option<u32>,
     #[arg(long)]
@@ -136,6 +162,11 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
             bail!("--fps must be in (0, 10000], got {fps}");
         }
     }
+    if cli.source != SourceArg::Screen
+        && (cli.window.is_some() || cli.region.is_some() || cli.crop.is_some())
+    {
+        bail!("--window, --region and --crop are for --source screen");
+    }
     Ok(match cli.source {
         SourceArg::Synthetic => Box::new(Synthetic::new(spec_of(cli)?, cli.fps.unwrap_or(30.0))),
         SourceArg::Images => {
@@ -179,6 +210,24 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
         }
         #[cfg(not(feature = "sim"))]
         SourceArg::Sim => bail!("this frame-server was built without the `sim` feature"),
+        SourceArg::Screen => {
+            use screen_capture::Target;
+            let target = match (&cli.window, cli.region) {
+                (Some(title), _) => Target::Window(title.clone()),
+                (None, Some(rect)) => Target::Region(rect),
+                (None, None) => Target::Screen,
+            };
+            let src = frame_server::screen::Screen::open(
+                cli.display.as_deref(),
+                &target,
+                spec_of(cli)?,
+                cli.crop,
+                cli.scale_filter,
+            )
+            .with_context(|| format!("cannot capture {target:?}"))?;
+            tracing::info!(source = %src.describe(), "capturing the screen");
+            Box::new(src)
+        }
     })
 }
 

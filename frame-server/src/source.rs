@@ -22,6 +22,8 @@ pub enum SourceError {
     Sim(String),
     #[error("iceoryx2: {0}")]
     Ipc(String),
+    #[error("screen capture: {0}")]
+    Capture(#[from] screen_capture::CaptureError),
 }
 
 /// Size and pixel format of every frame of a source.

@@ -24,6 +24,8 @@ enum SourceArg {
     Synthetic,
     Images,
     Sim,
+    /// A game window (--window) or screen region (--region) captured from the screen.
+    Screen,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -43,6 +45,7 @@ enum OutputArg {
 /// Examples:
 ///   supervisor                                          # drive the simulator, print a summary
 ///   supervisor --scene city-night-rain --seed 4 --duration 60
+///   supervisor --source screen --window "Grand Theft Auto V" --output keyboard
 ///   supervisor --source synthetic --output log --duration 10
 ///   supervisor --source images --dir data/drive1 --output log
 ///   supervisor --steer-model models/pilotnet.onnx --brake-mode paper
@@ -57,6 +60,12 @@ struct Cli {
     /// Dataset directory for --source images.
     #[arg(long)]
     dir: Option<PathBuf>,
+    /// --source screen: the window to capture, by title (frame-server --window).
+    #[arg(long, conflicts_with = "region")]
+    window: Option<String>,
+    /// --source screen: the screen region to capture, X,Y,W,H (frame-server --region).
+    #[arg(long)]
+    region: Option<String>,
     /// Simulator condition (road-time-weather) and seed.
     #[arg(long, default_value = "highway-day-sunny", env = "DUALDRIVE_SCENE")]
     scene: String,
@@ -95,6 +104,11 @@ struct Cli {
     /// Where the keys go (actuator --output). `sim` needs --source sim.
     #[arg(long, value_enum, env = "DUALDRIVE_OUTPUT")]
     output: Option<OutputArg>,
+    /// --output keyboard: the key map (actuator --key-map: inline `w=up,a=left,...` or a file).
+    /// The supervisor also uses it to release every mapped key when the actuator dies by a
+    /// signal (kill -9 cannot be caught), before restarting it.
+    #[arg(long, env = "DUALDRIVE_KEY_MAP")]
+    key_map: Option<String>,
     /// Length of the run in seconds (world time for the simulator in lockstep, else wall clock);
     /// the run ends when frame-server finishes. Default: 30 for the simulator, else until Ctrl-C.
     #[arg(long, env = "DUALDRIVE_DURATION")]
@@ -208,6 +222,8 @@ struct Plan {
     procs: Vec<Proc>,
     run_dir: PathBuf,
     duration: Option<f64>,
+    /// With `--output keyboard`: the key map to release after the actuator dies.
+    keyboard: Option<os_keys::KeyMap>,
 }
 
 fn plan(cli: &Cli) -> Result<Plan> {
@@ -270,7 +286,18 @@ fn plan(cli: &Cli) -> Result<Plan> {
                 rd("strip.png"),
             ]);
         }
+        SourceArg::Screen => {
+            if let Some(w) = &cli.window {
+                fs.extend(["--window".into(), w.clone()]);
+            }
+            if let Some(r) = &cli.region {
+                fs.extend(["--region".into(), r.clone()]);
+            }
+        }
         SourceArg::Synthetic => {}
+    }
+    if cli.source != SourceArg::Screen && (cli.window.is_some() || cli.region.is_some()) {
+        bail!("--window and --region are for --source screen");
     }
     if let Some(f) = cli.fps {
         fs.extend(["--fps".into(), f.to_string()]);
@@ -307,6 +334,15 @@ fn plan(cli: &Cli) -> Result<Plan> {
         OutputArg::Log => act.extend(["--log-file".into(), rd("keys.jsonl")]),
         _ => act.extend(["--key-log".into(), rd("keys.jsonl")]),
     }
+    let keyboard = match (output, &cli.key_map) {
+        (OutputArg::Keyboard, Some(m)) => {
+            act.extend(["--key-map".into(), m.clone()]);
+            Some(os_keys::KeyMap::load(m).with_context(|| format!("invalid --key-map {m:?}"))?)
+        }
+        (OutputArg::Keyboard, None) => Some(os_keys::KeyMap::default()),
+        (_, Some(_)) => bail!("--key-map is for --output keyboard"),
+        (_, None) => None,
+    };
     act.extend(["--summary".into(), rd("actuator-summary.json")]);
     if let Some(d) = cli.deadline_ms {
         act.extend(["--deadline-ms".into(), d.to_string()]);
@@ -348,6 +384,7 @@ fn plan(cli: &Cli) -> Result<Plan> {
         procs,
         run_dir,
         duration,
+        keyboard,
     })
 }
 
@@ -411,6 +448,24 @@ fn signal(child: &Child, sig: i32) {
     // SAFETY: kill(2) on our own child's pid; a pid that already exited is harmless (ESRCH).
     unsafe {
         libc::kill(child.id() as i32, sig);
+    }
+}
+
+/// Releases every key of `map` through a fresh connection to `$DISPLAY` (the actuator's), for
+/// when the actuator could not (killed by a signal).
+fn release_keys(map: &os_keys::KeyMap, events: &mut Events, why: String) {
+    match os_keys::emergency_release(None, map) {
+        Ok(()) => {
+            tracing::info!("released every mapped key after the actuator exited ({why})");
+            events.log("keys_released", json!({"why": why}));
+        }
+        Err(e) => {
+            tracing::error!("cannot release the keys after the actuator exited ({why}): {e}");
+            events.log(
+                "keys_release_failed",
+                json!({"why": why, "error": e.to_string()}),
+            );
+        }
     }
 }
 
@@ -556,6 +611,7 @@ fn run(cli: &Cli) -> Result<bool> {
         mut procs,
         run_dir,
         duration,
+        keyboard,
     } = plan(cli)?;
     let cleaned = schemas::remove_dead_nodes();
     if cleaned > 0 {
@@ -622,6 +678,12 @@ fn run(cli: &Cli) -> Result<bool> {
             let exit = Exit::from_status(status);
             let ran = p.started.elapsed();
             p.child = None;
+            if p.name == "actuator" && matches!(exit, Exit::Signal(_)) {
+                if let Some(map) = &keyboard {
+                    // A signal it could not catch (SIGKILL) may have left keys down.
+                    release_keys(map, &mut events, exit.describe());
+                }
+            }
             events.log(
                 "exit",
                 json!({"process": p.name, "exit": exit.describe(), "ran_s": ran.as_secs_f64()}),
@@ -683,6 +745,11 @@ fn run(cli: &Cli) -> Result<bool> {
         &mut events,
         &run_dir,
     );
+    if let Some(map) = &keyboard {
+        // The actuator releases its keys on SIGTERM; after a SIGKILL at the end of the grace
+        // period it could not: release them all once more (harmless when none is down).
+        release_keys(map, &mut events, "end of run".to_string());
+    }
     let restarts: BTreeMap<&str, u32> = procs.iter().map(|p| (p.name, p.state.restarts)).collect();
     events.log("end", json!({"outcome": outcome, "restarts": restarts}));
     if !cli.quiet {
