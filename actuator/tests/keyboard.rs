@@ -323,7 +323,15 @@ fn keyboard_output_presses_keys_and_releases_them_on_silence_sigterm_and_panic()
 
 #[test]
 fn a_bad_key_map_or_missing_display_is_a_clear_error() {
-    let dir = scratch("errors");
+    // A prefix of its own: these start-up failures never meet the other test's processes.
+    let dir = std::env::temp_dir().join(format!("act-errors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("config")).expect("scratch dir");
+    std::fs::write(
+        dir.join("config").join("iceoryx2.toml"),
+        format!("[global]\nprefix = \"acte{}_\"\n", std::process::id()),
+    )
+    .expect("iceoryx2 config");
     let out = Command::new(env!("CARGO_BIN_EXE_actuator"))
         .args(["--output", "keyboard", "--key-map", "w=nosuchkey"])
         .current_dir(&dir)

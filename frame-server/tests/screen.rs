@@ -154,7 +154,15 @@ fn a_missing_window_or_display_is_a_clear_error() {
     };
     let d = xvfb.display();
     let _win = TestWindow::create(d, TITLE, 0, 0, 64, 48).expect("test window");
-    let dir = scratch("errors");
+    // A prefix of its own: these start-up failures never meet the other test's processes.
+    let dir = std::env::temp_dir().join(format!("fs-errors-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(dir.join("config")).expect("scratch dir");
+    std::fs::write(
+        dir.join("config").join("iceoryx2.toml"),
+        format!("[global]\nprefix = \"fse{}_\"\n", std::process::id()),
+    )
+    .expect("iceoryx2 config");
 
     let out = frame_server(
         &dir,

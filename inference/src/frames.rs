@@ -4,10 +4,15 @@
 
 use std::fmt::{Debug, Display};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use iceoryx2::prelude::*;
-use schemas::{Frame, Inbox, Ipc, ReceiveError};
+use schemas::{
+    BrakeCommand, Frame, Inbox, Ipc, IpcNode, OpenError, ReceiveError, SteerCommand, Topic,
+};
+
+use crate::{Every, LatencyWindow, Summary};
 
 /// Why the frame loop stopped with an error.
 #[derive(Debug, thiserror::Error)]
@@ -95,6 +100,196 @@ pub fn run_frame_loop<E: Debug + Display>(
             None => handle(Wake::Tick).map_err(FrameLoopError::Handler)?,
         }
     }
+    Ok(())
+}
+
+/// The counters both model processes keep for their periodic summary: frames processed, skipped
+/// and invalid in the current window (and in total), and the latencies of the model run, of the
+/// process's own stage around it (input preparation or post-processing), from capture to the
+/// start of processing and from capture to publishing.
+pub struct FrameStats {
+    window_start: Instant,
+    pub processed: u64,
+    pub skipped: u64,
+    pub invalid: u64,
+    pub inference: LatencyWindow,
+    pub stage: LatencyWindow,
+    pub capture_to_start: LatencyWindow,
+    pub capture_to_publish: LatencyWindow,
+    pub total_processed: u64,
+    pub total_skipped: u64,
+}
+
+/// One summary window of [`FrameStats`], taken by [`FrameStats::take`].
+pub struct WindowSummary {
+    /// Processed frames per second over the window, formatted with one decimal.
+    pub fps: String,
+    pub processed: u64,
+    pub skipped: u64,
+    pub invalid: u64,
+    pub inference: Summary,
+    pub stage: Summary,
+    pub capture_to_start: Summary,
+    pub capture_to_publish: Summary,
+    pub total_processed: u64,
+    pub total_skipped: u64,
+}
+
+impl Default for FrameStats {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl FrameStats {
+    pub fn new() -> Self {
+        Self {
+            window_start: Instant::now(),
+            processed: 0,
+            skipped: 0,
+            invalid: 0,
+            inference: LatencyWindow::new(4096),
+            stage: LatencyWindow::new(4096),
+            capture_to_start: LatencyWindow::new(4096),
+            capture_to_publish: LatencyWindow::new(4096),
+            total_processed: 0,
+            total_skipped: 0,
+        }
+    }
+
+    /// Counts a frame whose processing starts now, `skipped` frames after the previous one.
+    pub fn start_frame(&mut self, frame: &Frame, skipped: u64) {
+        let start_us = schemas::monotonic_ns().saturating_sub(frame.capture_ns) / 1000;
+        self.capture_to_start
+            .record(u32::try_from(start_us).unwrap_or(u32::MAX));
+        self.processed += 1;
+        self.total_processed += 1;
+        self.skipped += skipped;
+        self.total_skipped += skipped;
+    }
+
+    /// Records the capture-to-publish latency of a published command.
+    pub fn published(&mut self, command: &impl Published) {
+        let us = command.publish_ns().saturating_sub(command.frame_capture_ns()) / 1000;
+        self.capture_to_publish
+            .record(u32::try_from(us).unwrap_or(u32::MAX));
+    }
+
+    /// The window so far; starts the next one.
+    pub fn take(&mut self) -> WindowSummary {
+        let secs = self.window_start.elapsed().as_secs_f64();
+        let summary = WindowSummary {
+            fps: format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
+            processed: self.processed,
+            skipped: self.skipped,
+            invalid: self.invalid,
+            inference: self.inference.take(),
+            stage: self.stage.take(),
+            capture_to_start: self.capture_to_start.take(),
+            capture_to_publish: self.capture_to_publish.take(),
+            total_processed: self.total_processed,
+            total_skipped: self.total_skipped,
+        };
+        self.window_start = Instant::now();
+        self.processed = 0;
+        self.skipped = 0;
+        self.invalid = 0;
+        summary
+    }
+}
+
+/// A process's statistics: the shared [`FrameStats`] and how the process logs its summary.
+pub trait ProcessStats {
+    fn frames(&mut self) -> &mut FrameStats;
+    /// Logs the summary of the current window and starts the next one.
+    fn log(&mut self);
+}
+
+/// A command published once per processed frame.
+pub trait Published: Debug + Copy + ZeroCopySend + 'static {
+    fn frame_capture_ns(&self) -> u64;
+    fn publish_ns(&self) -> u64;
+}
+
+impl Published for SteerCommand {
+    fn frame_capture_ns(&self) -> u64 {
+        self.frame_capture_ns
+    }
+    fn publish_ns(&self) -> u64 {
+        self.publish_ns
+    }
+}
+
+impl Published for BrakeCommand {
+    fn frame_capture_ns(&self) -> u64 {
+        self.frame_capture_ns
+    }
+    fn publish_ns(&self) -> u64 {
+        self.publish_ns
+    }
+}
+
+/// How a model process serves: its name (for the log), its iceoryx2 node, the topic it publishes
+/// and its loop timing.
+pub struct Service<'a, C: Published> {
+    /// The binary's name, e.g. `steer-proc`.
+    pub name: &'a str,
+    pub node_name: &'a str,
+    /// Opens the topic the commands go to.
+    pub output: fn(&IpcNode) -> Result<Topic<C>, OpenError>,
+    /// What a published message is, for the error when publishing fails (e.g. `steering command`).
+    pub command: &'a str,
+    /// Milliseconds between wake-ups without frames (at least 1).
+    pub tick_ms: u64,
+    /// Seconds between summaries in the log (0 or invalid = never).
+    pub summary_secs: f64,
+}
+
+/// The periodic summary timer for `secs` (none for 0 or a value that is not a duration).
+pub fn summary_timer(secs: f64) -> Option<Every> {
+    Duration::try_from_secs_f64(secs)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .map(Every::new)
+}
+
+/// Runs a model process until SIGINT/SIGTERM: opens the node, the frame topic and the command
+/// topic, calls `ready` (to log that it is ready), then turns every newest frame into one
+/// command with `process` and publishes it, logging a summary every `summary_secs` and once at
+/// the end.
+pub fn serve<C: Published, S: ProcessStats>(
+    service: &Service<'_, C>,
+    stats: &mut S,
+    ready: impl FnOnce(),
+    mut process: impl FnMut(&Frame, u64, &mut S) -> C,
+) -> anyhow::Result<()> {
+    let running = crate::process::shutdown_flag()?;
+    let node = schemas::create_node(service.node_name).context("cannot start iceoryx2")?;
+    let frames = schemas::frames(&node)?.subscriber()?;
+    let output = (service.output)(&node)?.publisher()?;
+    ready();
+
+    let mut summary = summary_timer(service.summary_secs);
+    run_frame_loop(
+        &frames,
+        Duration::from_millis(service.tick_ms.max(1)),
+        &running,
+        |wake| -> anyhow::Result<()> {
+            if let Wake::Frame { frame, skipped } = wake {
+                let command = process(frame, skipped, stats);
+                output
+                    .send(command)
+                    .with_context(|| format!("cannot publish the {}", service.command))?;
+                stats.frames().published(&command);
+            }
+            if summary.as_mut().is_some_and(Every::due) {
+                stats.log();
+            }
+            Ok(())
+        },
+    )?;
+    stats.log();
+    tracing::info!("{} stopped", service.name);
     Ok(())
 }
 

@@ -21,7 +21,10 @@ pub mod process;
 pub mod synthetic;
 pub mod timing;
 
-pub use frames::{run_frame_loop, FrameLoopError, SkipCounter, Wake};
+pub use frames::{
+    run_frame_loop, serve, FrameLoopError, FrameStats, ProcessStats, Published, Service, SkipCounter,
+    Wake, WindowSummary,
+};
 pub use metadata::{
     AnchorSpec, DetectionMetadata, InputColor, InputSpec, MetadataError, ModelMetadata, Task,
 };

@@ -56,6 +56,43 @@ pub fn resolve_model_path(path: &std::path::Path, default: &str) -> std::path::P
     }
 }
 
+/// The `main` both model processes share: sets up logging, runs `run` and reports an error as
+/// `<name>: error: <error with its causes>` on stderr with a failure exit status.
+pub fn main<E: std::fmt::Display>(
+    name: &str,
+    log_json: bool,
+    run: impl FnOnce() -> Result<(), E>,
+) -> std::process::ExitCode {
+    init_tracing(log_json);
+    match run() {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{name}: error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// `--bench N`: runs [`bench`] and prints the latency line on stdout.
+pub fn print_bench(
+    model: &mut crate::Model,
+    prep: &mut crate::Preprocessor,
+    runs: usize,
+) -> Result<(), crate::RunError> {
+    let summary = bench(model, prep, runs)?;
+    println!(
+        "{} ({}): {} runs after warm-up, p50 {} us, p99 {} us, mean {:.0} us, max {} us",
+        model.name(),
+        model.plan_kind(),
+        summary.count,
+        summary.p50,
+        summary.p99,
+        summary.mean,
+        summary.max
+    );
+    Ok(())
+}
+
 /// Runs the model `runs` times (after 10% warm-up runs, at least 3) on a mid-gray frame and
 /// returns the per-run latency of the model alone.
 pub fn bench(

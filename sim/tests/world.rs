@@ -110,3 +110,34 @@ fn intrinsics_project_the_road_ahead_below_the_horizon() {
     let v = i.cy + i.fy * (i.pitch_rad + (i.height_m / 30.0).atan()).tan();
     assert!(v > i.cy && v < 120.0);
 }
+
+/// Rendering is an observation: how often (or whether) a world was rendered before must change
+/// neither its future nor the next frame (lockstep warm-ups render still frames; `sim collect`
+/// renders every third tick).
+#[test]
+fn rendering_does_not_change_the_world_or_later_frames() {
+    for cond in ["city-night-rain", "highway-day-rain"] {
+        let mut often = world(9, cond, PixelLayout::Rgb8);
+        let mut never = world(9, cond, PixelLayout::Rgb8);
+        let mut buf = vec![0u8; often.camera().frame_bytes()];
+        for _ in 0..120 {
+            for _ in 0..3 {
+                often.render(&mut buf);
+            }
+            let a = often.expert_input();
+            let b = never.expert_input();
+            often.step(&a, 1.0 / 30.0);
+            never.step(&b, 1.0 / 30.0);
+        }
+        let mut last_often = vec![0u8; buf.len()];
+        let mut last_never = vec![0u8; buf.len()];
+        often.render(&mut last_often);
+        never.render(&mut last_never);
+        assert_eq!(
+            often.ground_truth().lateral_offset_m,
+            never.ground_truth().lateral_offset_m,
+            "{cond}: rendering changed the drive"
+        );
+        assert!(last_often == last_never, "{cond}: earlier renders changed a later frame");
+    }
+}

@@ -199,7 +199,13 @@ fn keys_are_released_after_the_actuator_is_killed() {
         "space still held after kill -9 of the actuator; {}",
         logs()
     );
-    let events = read(&run.join("events.jsonl"));
+    // The supervisor logs the release right after it went out: poll for the record.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let mut events = read(&run.join("events.jsonl"));
+    while !events.contains("\"keys_released\"") && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+        events = read(&run.join("events.jsonl"));
+    }
     assert!(events.contains("\"keys_released\""), "{events}");
 
     // SAFETY: kill(2) on our own child.
