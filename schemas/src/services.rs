@@ -15,8 +15,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::sample::Sample;
 
 use crate::messages::{
-    frame_len, ActuatorState, BrakeCommand, Frame, FrameError, FrameHeader, KeyState,
-    SteerCommand,
+    frame_len, ActuatorState, BrakeCommand, Frame, FrameError, FrameHeader, KeyState, SteerCommand,
 };
 use crate::SCHEMA_VERSION;
 
@@ -94,10 +93,18 @@ const COMMAND_QOS: Qos = Qos {
     borrowed: 2,
 };
 
+/// iceoryx2 logs a warning on every start that no config file exists (the intended default
+/// here); keep its log to errors unless `IOX2_LOG_LEVEL` asks for more.
+fn quiet_iceoryx2_logs() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+}
+
 /// Creates this process's node. `name` shows up in iceoryx2's node list (e.g. "steer-proc").
 /// Signal handling is left to the process (each installs its own SIGINT/SIGTERM handling so
 /// keys are released).
 pub fn create_node(name: &str) -> Result<IpcNode, OpenError> {
+    quiet_iceoryx2_logs();
     let node_name = NodeName::new(name).map_err(|e| OpenError::Node {
         name: name.to_string(),
         detail: format!("{e:?}"),
@@ -115,6 +122,7 @@ pub fn create_node(name: &str) -> Result<IpcNode, OpenError> {
 /// Removes the shared-memory resources of nodes whose process died (kill -9). Returns how many
 /// dead nodes were cleaned. Costs about a millisecond: call at start, never per frame.
 pub fn remove_dead_nodes() -> usize {
+    quiet_iceoryx2_logs();
     let mut dead = Vec::new();
     let _ = Node::<Ipc>::list(Config::global_config(), |state| {
         if let NodeState::Dead(view) = state {
@@ -277,7 +285,10 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Outbox<T> {
     /// Sends a small message by value (commands, states) and wakes the subscribers. Returns how
     /// many subscribers received it.
     pub fn send(&self, value: T) -> Result<usize, PublishError> {
-        let sample = self.publisher.loan_uninit().map_err(|e| self.loan_error(e))?;
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| self.loan_error(e))?;
         let sample = sample.write_payload(value);
         let receivers = sample.send().map_err(|e| self.send_error(e))?;
         self.wake();
@@ -295,7 +306,10 @@ impl Outbox<Frame> {
         fill: impl FnOnce(&mut [u8]),
     ) -> Result<usize, PublishError> {
         let len = frame_len(header.width, header.height, header.format)?;
-        let mut sample = self.publisher.loan_uninit().map_err(|e| self.loan_error(e))?;
+        let mut sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| self.loan_error(e))?;
         let frame = sample.payload_mut().as_mut_ptr();
         // SAFETY: `frame` points to a loaned, properly aligned Frame-sized slot in shared memory.
         // Every header field is written here; the pixel array is shared memory that iceoryx2
@@ -448,7 +462,12 @@ mod tests {
             cmd.frame_seq = seq;
             outbox.send(cmd).expect("send");
         }
-        let got: Vec<u64> = inbox.drain().expect("drain").iter().map(|c| c.frame_seq).collect();
+        let got: Vec<u64> = inbox
+            .drain()
+            .expect("drain")
+            .iter()
+            .map(|c| c.frame_seq)
+            .collect();
         assert_eq!(got, (0..10).collect::<Vec<_>>());
     }
 }

@@ -155,9 +155,32 @@ struct Cli {
     /// Do not print the end-of-run summary.
     #[arg(long)]
     quiet: bool,
+    /// Show the drive live in the viewer's window: auto = when a display exists ($DISPLAY) and
+    /// the viewer binary is built. The viewer only listens, so it never disturbs the drive.
+    #[arg(long, value_enum, default_value = "auto", env = "DUALDRIVE_VIEWER")]
+    viewer: ViewerArg,
+    /// Extra flags for the viewer (e.g. "--scale 3 --record drive.gif").
+    #[arg(long, allow_hyphen_values = true)]
+    viewer_args: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum ViewerArg {
+    Auto,
+    On,
+    Off,
+}
+
+/// Whether a graphical display is there for the viewer's window.
+fn display_available() -> bool {
+    ["DISPLAY", "WAYLAND_DISPLAY"]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some_and(|d| !d.is_empty()))
 }
 
 const NAMES: [&str; 4] = ["actuator", "steer-proc", "brake-proc", "frame-server"];
+/// Started after the four, only where wanted (`--viewer`); not part of `--only`'s choice.
+const VIEWER: &str = "viewer";
 
 struct Proc {
     name: &'static str,
@@ -174,6 +197,23 @@ fn split_args(s: &Option<String>) -> Vec<String> {
     s.as_deref()
         .map(|s| s.split_whitespace().map(str::to_string).collect())
         .unwrap_or_default()
+}
+
+/// The default run directory's name: the UTC time, with a suffix when a run started in the same
+/// second already took it (two runs must never share logs and pid files).
+fn fresh_run_name(bin_dir: &Path) -> String {
+    let stamp = utc_stamp();
+    let runs = bin_dir.parent().unwrap_or(bin_dir).join("runs");
+    (1..)
+        .map(|n| {
+            if n == 1 {
+                stamp.clone()
+            } else {
+                format!("{stamp}-{n}")
+            }
+        })
+        .find(|name| !runs.join(name).exists())
+        .unwrap_or(stamp)
 }
 
 /// UTC `YYYYmmdd-HHMMSS` without a date crate (civil-from-days, Howard Hinnant).
@@ -241,7 +281,7 @@ fn plan(cli: &Cli) -> Result<Plan> {
             .parent()
             .unwrap_or(&bin_dir)
             .join("runs")
-            .join(utc_stamp()),
+            .join(fresh_run_name(&bin_dir)),
     };
     std::fs::create_dir_all(&run_dir)
         .with_context(|| format!("cannot create the run directory {}", run_dir.display()))?;
@@ -380,6 +420,30 @@ fn plan(cli: &Cli) -> Result<Plan> {
             down: false,
         });
     }
+    let viewer_program = bin_dir.join(VIEWER);
+    let want_viewer = match cli.viewer {
+        ViewerArg::Off => false,
+        ViewerArg::On => true,
+        ViewerArg::Auto => display_available() && viewer_program.exists(),
+    };
+    if want_viewer {
+        if !viewer_program.exists() {
+            bail!(
+                "--viewer on: {} not found; build it: cargo build --release -p viewer",
+                viewer_program.display()
+            );
+        }
+        procs.push(Proc {
+            name: VIEWER,
+            program: viewer_program,
+            args: split_args(&cli.viewer_args),
+            child: None,
+            started: Instant::now(),
+            state: RestartState::default(),
+            restart_at: None,
+            down: false,
+        });
+    }
     Ok(Plan {
         procs,
         run_dir,
@@ -472,7 +536,13 @@ fn release_keys(map: &os_keys::KeyMap, events: &mut Events, why: String) {
 /// SIGTERM everyone, wait up to `grace`, SIGKILL the rest. Frame-server first, so the models and
 /// the actuator see the end of the stream rather than a dead model.
 fn stop_all(procs: &mut [Proc], grace: Duration, events: &mut Events, run_dir: &Path) {
-    let order = ["frame-server", "steer-proc", "brake-proc", "actuator"];
+    let order = [
+        "frame-server",
+        "steer-proc",
+        "brake-proc",
+        "actuator",
+        VIEWER,
+    ];
     for name in order {
         if let Some(c) = procs
             .iter()
@@ -692,6 +762,12 @@ fn run(cli: &Cli) -> Result<bool> {
                 tracing::info!("frame-server finished its source: the run is over");
                 outcome = "finished";
                 break 'run;
+            }
+            if p.name == VIEWER {
+                // Only an observer: a closed or failed window must not end or restart the drive.
+                tracing::warn!("viewer {}; the drive goes on without it", exit.describe());
+                p.down = true;
+                continue;
             }
             match policy.on_exit(&mut p.state, exit, ran) {
                 Verdict::RestartAfter(delay) => {
