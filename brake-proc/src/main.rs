@@ -9,7 +9,7 @@
 use std::path::Path;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
 use brake_proc::ttc::TrackConfig;
@@ -18,9 +18,10 @@ use brake_proc::{
     LaneRegion, PostConfig, Postprocessor, Tracker, DEFAULT_VEHICLE_CLASSES,
 };
 use clap::Parser;
+use inference::process::{LoopArgs, Plan};
 use inference::{
-    elapsed_us, run_frame_loop, Every, Expect, ExpectedOutput, LatencyWindow, Model, ModelFile,
-    Optimisation, Preprocessor, Task, Wake,
+    elapsed_us, serve, Expect, ExpectedOutput, FrameStats, Model, ModelFile, Preprocessor,
+    ProcessStats, Service, Task,
 };
 use schemas::text::FixedText;
 use schemas::{BrakeCommand, BrakeMode, CommandStatus, Frame, SCHEMA_VERSION};
@@ -143,40 +144,8 @@ struct Args {
     #[arg(long, default_value = "brake-proc")]
     node_name: String,
 
-    /// Seconds between rate/latency summaries in the log (0 = never).
-    #[arg(long, default_value_t = 5.0)]
-    summary_secs: f64,
-
-    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries
-    /// (1 to 10000).
-    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
-    tick_ms: u64,
-
-    /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
-    /// (no iceoryx2).
-    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
-    bench: Option<u64>,
-
-    /// Log JSON lines instead of text.
-    #[arg(long)]
-    log_json: bool,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Plan {
-    Plain,
-    Nhwc,
-    Auto,
-}
-
-impl From<Plan> for Optimisation {
-    fn from(plan: Plan) -> Self {
-        match plan {
-            Plan::Plain => Optimisation::Plain,
-            Plan::Nhwc => Optimisation::ConvNhwc,
-            Plan::Auto => Optimisation::Auto,
-        }
-    }
+    #[command(flatten)]
+    common: LoopArgs,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -196,14 +165,7 @@ impl From<Mode> for BrakeMode {
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    inference::process::init_tracing(args.log_json);
-    match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("brake-proc: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    inference::process::main("brake-proc", args.common.log_json, || run(args))
 }
 
 /// The loaded detector with its post-processing.
@@ -397,63 +359,44 @@ fn frame_camera(frame: &Frame, args: &Args) -> Camera {
     )
 }
 
+/// Counters for the periodic summary.
 struct Stats {
-    window_start: Instant,
-    processed: u64,
-    skipped: u64,
-    invalid: u64,
+    frames: FrameStats,
     braking: u64,
-    inference: LatencyWindow,
-    post: LatencyWindow,
-    capture_to_start: LatencyWindow,
-    capture_to_publish: LatencyWindow,
-    total_processed: u64,
-    total_skipped: u64,
 }
 
 impl Stats {
     fn new() -> Self {
         Self {
-            window_start: Instant::now(),
-            processed: 0,
-            skipped: 0,
-            invalid: 0,
+            frames: FrameStats::new(),
             braking: 0,
-            inference: LatencyWindow::new(4096),
-            post: LatencyWindow::new(4096),
-            capture_to_start: LatencyWindow::new(4096),
-            capture_to_publish: LatencyWindow::new(4096),
-            total_processed: 0,
-            total_skipped: 0,
         }
+    }
+}
+
+impl ProcessStats for Stats {
+    fn frames(&mut self) -> &mut FrameStats {
+        &mut self.frames
     }
 
     fn log(&mut self) {
-        let secs = self.window_start.elapsed().as_secs_f64();
-        let inf = self.inference.take();
-        let post = self.post.take();
-        let start = self.capture_to_start.take();
-        let e2e = self.capture_to_publish.take();
+        let w = self.frames.take();
         tracing::info!(
-            fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
-            processed = self.processed,
-            skipped = self.skipped,
-            invalid = self.invalid,
+            fps = w.fps,
+            processed = w.processed,
+            skipped = w.skipped,
+            invalid = w.invalid,
             braking = self.braking,
-            inference_p50_us = inf.p50,
-            inference_p99_us = inf.p99,
-            post_p50_us = post.p50,
-            capture_to_start_p50_us = start.p50,
-            capture_to_publish_p50_us = e2e.p50,
-            capture_to_publish_p99_us = e2e.p99,
-            total_processed = self.total_processed,
-            total_skipped = self.total_skipped,
+            inference_p50_us = w.inference.p50,
+            inference_p99_us = w.inference.p99,
+            post_p50_us = w.stage.p50,
+            capture_to_start_p50_us = w.capture_to_start.p50,
+            capture_to_publish_p50_us = w.capture_to_publish.p50,
+            capture_to_publish_p99_us = w.capture_to_publish.p99,
+            total_processed = w.total_processed,
+            total_skipped = w.total_skipped,
             "braking summary"
         );
-        self.window_start = Instant::now();
-        self.processed = 0;
-        self.skipped = 0;
-        self.invalid = 0;
         self.braking = 0;
     }
 }
@@ -463,77 +406,52 @@ fn run(args: Args) -> Result<()> {
     let mut detector = load_detector(&args)?;
     let model_name = FixedText::<32>::new(detector.model.name());
 
-    if let Some(runs) = args.bench.map(|n| n as usize) {
-        let summary = inference::process::bench(&mut detector.model, &mut detector.prep, runs)
+    if let Some(runs) = args.common.bench.map(|n| n as usize) {
+        inference::process::print_bench(&mut detector.model, &mut detector.prep, runs)
             .context("benchmark run failed")?;
-        println!(
-            "{} ({}): {} runs after warm-up, p50 {} us, p99 {} us, mean {:.0} us, max {} us",
-            detector.model.name(),
-            detector.model.plan_kind(),
-            summary.count,
-            summary.p50,
-            summary.p99,
-            summary.mean,
-            summary.max
-        );
         return Ok(());
     }
 
     let mut decider = Decider::new(decision_config, lane, Tracker::new(track_config));
-    let running = inference::process::shutdown_flag()?;
-    let node = schemas::create_node(&args.node_name).context("cannot start iceoryx2")?;
-    let frames = schemas::frames(&node)?.subscriber()?;
-    let braking = schemas::braking(&node)?.publisher()?;
-    tracing::info!(
-        model = %detector.model.path().display(),
-        name = detector.model.name(),
-        mode = ?decider.config.mode,
-        "brake-proc ready, waiting for frames on {}",
-        schemas::FRAMES
-    );
-
-    let mut stats = Stats::new();
-    let mut summary = Duration::try_from_secs_f64(args.summary_secs)
-        .ok()
-        .filter(|d| !d.is_zero())
-        .map(Every::new);
+    let service = Service {
+        name: "brake-proc",
+        node_name: &args.node_name,
+        output: schemas::braking,
+        command: "brake command",
+        tick_ms: args.common.tick_ms,
+        summary_secs: args.common.summary_secs,
+    };
+    let shown_path = detector.model.path().display().to_string();
+    let name = detector.model.name().to_string();
+    let mode = decider.config.mode;
     let mut detections: Vec<Detection> = Vec::with_capacity(256);
     let mut warned = 0u64;
-
-    run_frame_loop(
-        &frames,
-        Duration::from_millis(args.tick_ms.max(1)),
-        &running,
-        |wake| -> Result<()> {
-            if let Wake::Frame { frame, skipped } = wake {
-                let command = process_frame(
-                    frame,
-                    skipped,
-                    &mut detector,
-                    &mut decider,
-                    &args,
-                    model_name,
-                    &mut stats,
-                    &mut warned,
-                    &mut detections,
-                );
-                braking
-                    .send(command)
-                    .context("cannot publish the brake command")?;
-                let us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
-                stats
-                    .capture_to_publish
-                    .record(u32::try_from(us).unwrap_or(u32::MAX));
-            }
-            if summary.as_mut().is_some_and(Every::due) {
-                stats.log();
-            }
-            Ok(())
+    serve(
+        &service,
+        &mut Stats::new(),
+        || {
+            tracing::info!(
+                model = %shown_path,
+                name,
+                mode = ?mode,
+                "brake-proc ready, waiting for frames on {}",
+                schemas::FRAMES
+            )
         },
-    )?;
-    stats.log();
-    tracing::info!("brake-proc stopped");
-    Ok(())
+        |frame, skipped, stats| {
+            process_frame(
+                frame,
+                skipped,
+                &mut detector,
+                &mut decider,
+                &args,
+                model_name,
+                stats,
+                &mut warned,
+                &mut detections,
+            )
+        },
+    )
 }
 
 /// One frame → one command (invalid when the frame or the model output is unusable).
@@ -566,14 +484,7 @@ fn process_frame(
         frames_skipped: skipped,
         model_name,
     };
-    let start_us = schemas::monotonic_ns().saturating_sub(frame.capture_ns) / 1000;
-    stats
-        .capture_to_start
-        .record(u32::try_from(start_us).unwrap_or(u32::MAX));
-    stats.processed += 1;
-    stats.total_processed += 1;
-    stats.skipped += skipped;
-    stats.total_skipped += skipped;
+    stats.frames.start_frame(frame, skipped);
     match infer(detector, frame, &mut command.inference_us, detections) {
         Ok(()) => {
             let started = Instant::now();
@@ -585,7 +496,7 @@ fn process_frame(
             };
             let time_s = frame.world_ns as f64 * 1e-9;
             let d = decider.decide(detections, &camera, time_s, speed);
-            stats.post.record(elapsed_us(started));
+            stats.frames.stage.record(elapsed_us(started));
             command.status = CommandStatus::Valid;
             command.brake = d.brake;
             command.nearest_distance_m = d.distance_m;
@@ -598,7 +509,7 @@ fn process_frame(
             }
         }
         Err(e) => {
-            stats.invalid += 1;
+            stats.frames.invalid += 1;
             *warned += 1;
             if inference::process::worth_logging(*warned) {
                 tracing::warn!(
@@ -609,7 +520,7 @@ fn process_frame(
             }
         }
     }
-    stats.inference.record(command.inference_us);
+    stats.frames.inference.record(command.inference_us);
     command.publish_ns = schemas::monotonic_ns();
     tracing::debug!(
         seq = command.frame_seq,

@@ -170,7 +170,10 @@ impl FrameStats {
 
     /// Records the capture-to-publish latency of a published command.
     pub fn published(&mut self, command: &impl Published) {
-        let us = command.publish_ns().saturating_sub(command.frame_capture_ns()) / 1000;
+        let us = command
+            .publish_ns()
+            .saturating_sub(command.frame_capture_ns())
+            / 1000;
         self.capture_to_publish
             .record(u32::try_from(us).unwrap_or(u32::MAX));
     }
@@ -269,6 +272,8 @@ pub fn serve<C: Published, S: ProcessStats>(
     let output = (service.output)(&node)?.publisher()?;
     ready();
 
+    // The first window starts when the process is ready, not when `stats` was made.
+    stats.frames().window_start = Instant::now();
     let mut summary = summary_timer(service.summary_secs);
     run_frame_loop(
         &frames,

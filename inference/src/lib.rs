@@ -19,11 +19,13 @@ pub mod model;
 pub mod prep;
 pub mod process;
 pub mod synthetic;
+#[cfg(feature = "testing")]
+pub mod testing;
 pub mod timing;
 
 pub use frames::{
-    run_frame_loop, serve, FrameLoopError, FrameStats, ProcessStats, Published, Service, SkipCounter,
-    Wake, WindowSummary,
+    run_frame_loop, serve, FrameLoopError, FrameStats, ProcessStats, Published, Service,
+    SkipCounter, Wake, WindowSummary,
 };
 pub use metadata::{
     AnchorSpec, DetectionMetadata, InputColor, InputSpec, MetadataError, ModelMetadata, Task,

@@ -3,6 +3,47 @@
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
+/// The flags both model processes share: summaries, wake-ups, `--bench` and the log format
+/// (`#[command(flatten)]` into each process's arguments).
+#[derive(Debug, clap::Args)]
+pub struct LoopArgs {
+    /// Seconds between rate/latency summaries in the log (0 = never).
+    #[arg(long, default_value_t = 5.0)]
+    pub summary_secs: f64,
+
+    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries
+    /// (1 to 10000).
+    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
+    pub tick_ms: u64,
+
+    /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
+    /// (no iceoryx2).
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
+    pub bench: Option<u64>,
+
+    /// Log JSON lines instead of text.
+    #[arg(long)]
+    pub log_json: bool,
+}
+
+/// `--plan`: how tract optimises the plan.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum Plan {
+    Plain,
+    Nhwc,
+    Auto,
+}
+
+impl From<Plan> for crate::Optimisation {
+    fn from(plan: Plan) -> Self {
+        match plan {
+            Plan::Plain => crate::Optimisation::Plain,
+            Plan::Nhwc => crate::Optimisation::ConvNhwc,
+            Plan::Auto => crate::Optimisation::Auto,
+        }
+    }
+}
+
 /// Logs to stderr; `RUST_LOG` is honoured (default `info`), `json` switches to JSON lines.
 /// iceoryx2's own log follows `IOX2_LOG_LEVEL` (default `error`: it otherwise warns at every
 /// start that no config file exists).

@@ -7,13 +7,13 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use inference::process::{LoopArgs, Plan};
 use inference::{
-    elapsed_us, run_frame_loop, Every, Expect, LatencyWindow, Model, Optimisation, Preprocessor,
-    Wake,
+    elapsed_us, serve, Expect, FrameStats, Model, Preprocessor, ProcessStats, Service,
 };
 use schemas::text::FixedText;
 use schemas::{CommandStatus, Frame, SteerCommand, SCHEMA_VERSION};
@@ -41,40 +41,8 @@ struct Args {
     #[arg(long, default_value = "steer-proc")]
     node_name: String,
 
-    /// Seconds between rate/latency summaries in the log (0 = never).
-    #[arg(long, default_value_t = 5.0)]
-    summary_secs: f64,
-
-    /// Milliseconds between wake-ups without frames, to notice shutdown and log summaries
-    /// (1 to 10000).
-    #[arg(long, default_value_t = 100, value_parser = clap::value_parser!(u64).range(1..=10_000))]
-    tick_ms: u64,
-
-    /// Load the model, run it N times on a mid-gray frame, print the latency p50/p99 and exit
-    /// (no iceoryx2).
-    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..=1_000_000))]
-    bench: Option<u64>,
-
-    /// Log JSON lines instead of text.
-    #[arg(long)]
-    log_json: bool,
-}
-
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
-enum Plan {
-    Plain,
-    Nhwc,
-    Auto,
-}
-
-impl From<Plan> for Optimisation {
-    fn from(plan: Plan) -> Self {
-        match plan {
-            Plan::Plain => Optimisation::Plain,
-            Plan::Nhwc => Optimisation::ConvNhwc,
-            Plan::Auto => Optimisation::Auto,
-        }
-    }
+    #[command(flatten)]
+    common: LoopArgs,
 }
 
 /// What to publish for a raw model output: a finite value is clamped to [-1, 1]; NaN/inf is
@@ -88,73 +56,42 @@ fn decide(raw: f32) -> (CommandStatus, f32) {
 }
 
 /// Counters for the periodic summary.
-struct Stats {
-    window_start: Instant,
-    processed: u64,
-    skipped: u64,
-    invalid: u64,
-    inference: LatencyWindow,
-    prepare: LatencyWindow,
-    capture_to_start: LatencyWindow,
-    capture_to_publish: LatencyWindow,
-    total_processed: u64,
-    total_skipped: u64,
-}
+struct Stats(FrameStats);
 
 impl Stats {
     fn new() -> Self {
-        Self {
-            window_start: Instant::now(),
-            processed: 0,
-            skipped: 0,
-            invalid: 0,
-            inference: LatencyWindow::new(4096),
-            prepare: LatencyWindow::new(4096),
-            capture_to_start: LatencyWindow::new(4096),
-            capture_to_publish: LatencyWindow::new(4096),
-            total_processed: 0,
-            total_skipped: 0,
-        }
+        Self(FrameStats::new())
+    }
+}
+
+impl ProcessStats for Stats {
+    fn frames(&mut self) -> &mut FrameStats {
+        &mut self.0
     }
 
     fn log(&mut self) {
-        let secs = self.window_start.elapsed().as_secs_f64();
-        let inf = self.inference.take();
-        let prep = self.prepare.take();
-        let start = self.capture_to_start.take();
-        let e2e = self.capture_to_publish.take();
+        let w = self.0.take();
         tracing::info!(
-            fps = format!("{:.1}", self.processed as f64 / secs.max(1e-9)),
-            processed = self.processed,
-            skipped = self.skipped,
-            invalid = self.invalid,
-            inference_p50_us = inf.p50,
-            inference_p99_us = inf.p99,
-            prepare_p50_us = prep.p50,
-            capture_to_start_p50_us = start.p50,
-            capture_to_publish_p50_us = e2e.p50,
-            capture_to_publish_p99_us = e2e.p99,
-            total_processed = self.total_processed,
-            total_skipped = self.total_skipped,
+            fps = w.fps,
+            processed = w.processed,
+            skipped = w.skipped,
+            invalid = w.invalid,
+            inference_p50_us = w.inference.p50,
+            inference_p99_us = w.inference.p99,
+            prepare_p50_us = w.stage.p50,
+            capture_to_start_p50_us = w.capture_to_start.p50,
+            capture_to_publish_p50_us = w.capture_to_publish.p50,
+            capture_to_publish_p99_us = w.capture_to_publish.p99,
+            total_processed = w.total_processed,
+            total_skipped = w.total_skipped,
             "steering summary"
         );
-        self.window_start = Instant::now();
-        self.processed = 0;
-        self.skipped = 0;
-        self.invalid = 0;
     }
 }
 
 fn main() -> ExitCode {
     let args = Args::parse();
-    inference::process::init_tracing(args.log_json);
-    match run(args) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("steer-proc: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    inference::process::main("steer-proc", args.common.log_json, || run(args))
 }
 
 fn run(args: Args) -> Result<()> {
@@ -164,72 +101,45 @@ fn run(args: Args) -> Result<()> {
     let mut prep = Preprocessor::new(&model.metadata().input);
     let model_name = FixedText::<32>::new(model.name());
 
-    if let Some(runs) = args.bench.map(|n| n as usize) {
-        let summary = inference::process::bench(&mut model, &mut prep, runs)
+    if let Some(runs) = args.common.bench.map(|n| n as usize) {
+        inference::process::print_bench(&mut model, &mut prep, runs)
             .context("benchmark run failed")?;
-        println!(
-            "{} ({}): {} runs after warm-up, p50 {} us, p99 {} us, mean {:.0} us, max {} us",
-            model.name(),
-            model.plan_kind(),
-            summary.count,
-            summary.p50,
-            summary.p99,
-            summary.mean,
-            summary.max
-        );
         return Ok(());
     }
 
-    let running = inference::process::shutdown_flag()?;
-    let node = schemas::create_node(&args.node_name).context("cannot start iceoryx2")?;
-    let frames = schemas::frames(&node)?.subscriber()?;
-    let steering = schemas::steering(&node)?.publisher()?;
-    tracing::info!(
-        model = %model.path().display(),
-        name = model.name(),
-        "steer-proc ready, waiting for frames on {}",
-        schemas::FRAMES
-    );
-
-    let mut stats = Stats::new();
-    let mut summary = Duration::try_from_secs_f64(args.summary_secs)
-        .ok()
-        .filter(|d| !d.is_zero())
-        .map(Every::new);
+    let service = Service {
+        name: "steer-proc",
+        node_name: &args.node_name,
+        output: schemas::steering,
+        command: "steering command",
+        tick_ms: args.common.tick_ms,
+        summary_secs: args.common.summary_secs,
+    };
+    let (shown_path, name) = (model.path().display().to_string(), model.name().to_string());
     let mut warned_frames = 0u64;
-
-    run_frame_loop(
-        &frames,
-        Duration::from_millis(args.tick_ms.max(1)),
-        &running,
-        |wake| -> Result<()> {
-            if let Wake::Frame { frame, skipped } = wake {
-                let command = process_frame(
-                    frame,
-                    skipped,
-                    &mut model,
-                    &mut prep,
-                    model_name,
-                    &mut stats,
-                    &mut warned_frames,
-                );
-                steering
-                    .send(command)
-                    .context("cannot publish the steering command")?;
-                let publish_us = command.publish_ns.saturating_sub(command.frame_capture_ns) / 1000;
-                stats
-                    .capture_to_publish
-                    .record(u32::try_from(publish_us).unwrap_or(u32::MAX));
-            }
-            if summary.as_mut().is_some_and(Every::due) {
-                stats.log();
-            }
-            Ok(())
+    serve(
+        &service,
+        &mut Stats::new(),
+        || {
+            tracing::info!(
+                model = %shown_path,
+                name,
+                "steer-proc ready, waiting for frames on {}",
+                schemas::FRAMES
+            )
         },
-    )?;
-    stats.log();
-    tracing::info!("steer-proc stopped");
-    Ok(())
+        |frame, skipped, stats| {
+            process_frame(
+                frame,
+                skipped,
+                &mut model,
+                &mut prep,
+                model_name,
+                stats,
+                &mut warned_frames,
+            )
+        },
+    )
 }
 
 fn process_frame(
@@ -252,18 +162,12 @@ fn process_frame(
         frames_skipped: skipped,
         model_name,
     };
-    let start_us = schemas::monotonic_ns().saturating_sub(frame.capture_ns) / 1000;
-    stats
-        .capture_to_start
-        .record(u32::try_from(start_us).unwrap_or(u32::MAX));
-    stats.processed += 1;
-    stats.total_processed += 1;
-    stats.skipped += skipped;
-    stats.total_skipped += skipped;
+    let stats = &mut stats.0;
+    stats.start_frame(frame, skipped);
 
     let started = Instant::now();
     let prepared = model.fill_input(|input| prep.prepare_frame(frame, input));
-    stats.prepare.record(elapsed_us(started));
+    stats.stage.record(elapsed_us(started));
     let outcome = match prepared {
         Ok(Ok(())) => {
             let started = Instant::now();
@@ -321,6 +225,7 @@ fn warn_sometimes(count: &mut u64, message: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use inference::Optimisation;
 
     #[test]
     fn finite_outputs_are_clamped_and_valid() {

@@ -21,10 +21,9 @@ from . import data as D
 from .detection_data import augment_detection, load_targets
 from .detector import DetectorConfig, MobileNetSSD, evaluate_detections, postprocess, ssd_loss
 from .errors import CheckpointError, DualdriveError
-from .logutil import setup_logging
 from .ship import DETECTOR_MEAN, DETECTOR_STD
-from .trainutil import (CsvLog, Schedule, Timer, load_checkpoint, plot_curves, save_checkpoint,
-                        seed_everything, set_lr, setup_threads)
+from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
+                        plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
 
 log = logging.getLogger("dualdrive.train_detector")
 FIELDS = ["epoch", "train_loss", "train_cls", "train_box", "val_loss", "val_mAP50", "lr",
@@ -136,11 +135,7 @@ def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx
 
 def train(args: argparse.Namespace) -> dict:
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
-    setup_logging(args.verbose, str(out / "train.log"))
-    setup_threads(args.threads)
-    seed_everything(args.seed)
-    log.info("args: %s", vars(args))
+    start_run(args, out, log)
     ds = D.load_dataset(args.data, cache_dir=args.cache_dir or out / "cache",
                         max_frames=args.max_frames, show_progress=not args.no_progress)
     targets = load_targets(args.data, ds.frames, ds.width, ds.height)
@@ -167,18 +162,11 @@ def train(args: argparse.Namespace) -> dict:
     log.info("detector: %d parameters, %d anchors, feature maps %s", n_params,
              len(model.anchors), model.anchor_spec.feature_maps)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch = -(-len(tr) // args.batch_size)
-    if args.max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, args.max_steps_per_epoch)
-    sched = Schedule(args.lr, steps_per_epoch * args.epochs,
-                     time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None)
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr))
     start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if args.resume:
-        ck = load_checkpoint(out / "last.pt", kind="detection", model_name="detector")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch, step, best, bad = ck["epoch"] + 1, ck["step"], ck["best"], ck["bad_epochs"]
-        elapsed0 = ck.get("elapsed_s", 0.0)
+        _, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
+            out / "last.pt", model, opt, kind="detection", model_name="detector")
         log.info("resumed from %s at epoch %d", out / "last.pt", start_epoch)
     csvlog = CsvLog(out / "log.csv", FIELDS, resume=args.resume)
     timer = Timer(elapsed0)
@@ -186,16 +174,13 @@ def train(args: argparse.Namespace) -> dict:
     stopped = "max epochs"
     lr = args.lr
     for epoch in range(start_epoch, args.epochs + 1):
-        if sched.progress(step, timer.elapsed()) >= 1.0:
+        if sched.done(step, timer.elapsed()):
             stopped = "time budget / schedule done"
             break
         model.train()
         t_ep = Timer()
         perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
-        it = range(steps_per_epoch)
-        if not args.no_progress:
-            from tqdm import tqdm
-            it = tqdm(it, desc=f"detector epoch {epoch}", unit="batch", mininterval=5.0)
+        it = batches(steps_per_epoch, f"detector epoch {epoch}", no_progress=args.no_progress)
         tot = tc = tb = 0.0
         n = 0
         for b in it:
@@ -218,11 +203,11 @@ def train(args: argparse.Namespace) -> dict:
             n += len(idx)
             if hasattr(it, "set_postfix"):
                 it.set_postfix(loss=f"{tot / n:.3f}", lr=f"{lr:.2e}")
-            if sched.progress(step, timer.elapsed()) >= 1.0:
+            if sched.done(step, timer.elapsed()):
                 break
         val_loss, val_map = float("nan"), float("nan")
         if len(va):
-            last = sched.progress(step, timer.elapsed()) >= 1.0 or epoch == args.epochs
+            last = sched.done(step, timer.elapsed()) or epoch == args.epochs
             if epoch % args.eval_every == 0 or last:
                 val_loss, vm = run_eval(model, ds.images, targets, va,
                                         score_thr=args.score_threshold)
@@ -237,16 +222,11 @@ def train(args: argparse.Namespace) -> dict:
                  "(%.0f s)", epoch, row["train_loss"], row["train_cls"], row["train_box"],
                  val_loss, val_map, lr, row["epoch_s"])
         score = val_loss if len(va) else row["train_loss"]
-        if score < best - 1e-6:
-            best, bad = score, 0
-            save_checkpoint(out / "best.pt", kind="detection", model_name="detector",
-                            model=model.state_dict(), epoch=epoch, width_mult=args.width_mult)
-        else:
-            bad += 1
-        save_checkpoint(out / "last.pt", kind="detection", model_name="detector",
-                        model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch,
-                        step=step, best=best, bad_epochs=bad, elapsed_s=timer.elapsed(),
-                        width_mult=args.width_mult, args=vars(args))
+        best, bad = checkpoint_epoch(out, score, best, bad, kind="detection",
+                                     model_name="detector", model=model, opt=opt, epoch=epoch,
+                                     step=step, timer=timer, args=args,
+                                     best_extra={"width_mult": args.width_mult},
+                                     last_extra={"width_mult": args.width_mult})
         plot_curves(csvlog.read(), out / "curves.png", "detector: SSD loss",
                     [("train_loss", "train (augmented)"), ("val_loss", "validation")])
         if bad >= args.patience:
@@ -299,14 +279,7 @@ def _val_loss(model, images, targets, idx, batch: int = 256):
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        train(args)
-    except DualdriveError as e:
-        logging.getLogger("dualdrive").error("%s", e)
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(build_parser(), train, argv)
 
 
 if __name__ == "__main__":

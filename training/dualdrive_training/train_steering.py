@@ -20,10 +20,9 @@ import torch.nn.functional as F
 
 from . import data as D
 from .errors import DualdriveError
-from .logutil import setup_logging
 from .models import STEERING_MODELS, build_steering_model, count_parameters
-from .trainutil import (CsvLog, Schedule, Timer, load_checkpoint, plot_curves, save_checkpoint,
-                        seed_everything, set_lr, setup_threads)
+from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
+                        plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
 
 log = logging.getLogger("dualdrive.train_steering")
 FIELDS = ["epoch", "train_loss", "val_mse", "val_mae", "lr", "epoch_s", "elapsed_s", "samples"]
@@ -97,11 +96,7 @@ def metrics_by_condition(pred: torch.Tensor, y: torch.Tensor, conds: np.ndarray)
 
 def train(args: argparse.Namespace) -> dict:
     out: Path = args.out or Path("runs") / args.model
-    out.mkdir(parents=True, exist_ok=True)
-    setup_logging(args.verbose, str(out / "train.log"))
-    setup_threads(args.threads)
-    seed_everything(args.seed)
-    log.info("args: %s", vars(args))
+    start_run(args, out, log)
     target = args.target
     if target == "auto":
         header = (args.data / "labels.csv").open().readline() if (
@@ -123,18 +118,11 @@ def train(args: argparse.Namespace) -> dict:
     model = build_steering_model(args.model).to(memory_format=torch.channels_last)
     log.info("%s: %d parameters", args.model, count_parameters(model))
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch = -(-len(tr) // args.batch_size)
-    if args.max_steps_per_epoch:
-        steps_per_epoch = min(steps_per_epoch, args.max_steps_per_epoch)
-    sched = Schedule(args.lr, steps_per_epoch * args.epochs,
-                     time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None)
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr))
     start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if args.resume:
-        ck = load_checkpoint(out / "last.pt", kind="steering", model_name=args.model)
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        start_epoch, step, best, bad = ck["epoch"] + 1, ck["step"], ck["best"], ck["bad_epochs"]
-        elapsed0 = ck.get("elapsed_s", 0.0)
+        ck, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
+            out / "last.pt", model, opt, kind="steering", model_name=args.model)
         torch.set_rng_state(ck["torch_rng"])
         log.info("resumed from %s at epoch %d (best val mse %.5f)", out / "last.pt",
                  start_epoch, best)
@@ -144,16 +132,14 @@ def train(args: argparse.Namespace) -> dict:
     y_all = ds.steering
     stopped = "max epochs"
     for epoch in range(start_epoch, args.epochs + 1):
-        if sched.progress(step, timer.elapsed()) >= 1.0:
+        if sched.done(step, timer.elapsed()):
             stopped = "time budget / schedule done"
             break
         model.train()
         t_ep = Timer()
         perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
-        it = range(steps_per_epoch)
-        if not args.no_progress:
-            from tqdm import tqdm
-            it = tqdm(it, desc=f"{args.model} epoch {epoch}", unit="batch", mininterval=5.0)
+        it = batches(steps_per_epoch, f"{args.model} epoch {epoch}",
+                     no_progress=args.no_progress)
         tot, n = 0.0, 0
         for b in it:
             idx = perm[b * args.batch_size:(b + 1) * args.batch_size]
@@ -172,7 +158,7 @@ def train(args: argparse.Namespace) -> dict:
             n += len(idx)
             if hasattr(it, "set_postfix"):
                 it.set_postfix(loss=f"{tot / n:.4f}", lr=f"{lr:.2e}")
-            if sched.progress(step, timer.elapsed()) >= 1.0:
+            if sched.done(step, timer.elapsed()):
                 break
         train_loss = tot / max(1, n)
         if len(va):
@@ -186,16 +172,11 @@ def train(args: argparse.Namespace) -> dict:
         csvlog.append(row)
         log.info("epoch %d: train %.5f val mse %.5f mae %.4f lr %.2e (%.0f s)", epoch,
                  train_loss, val_mse, val_mae, lr, row["epoch_s"])
-        if val_mse < best - 1e-6:
-            best, bad = val_mse, 0
-            save_checkpoint(out / "best.pt", kind="steering", model_name=args.model,
-                            model=model.state_dict(), epoch=epoch, val_mse=val_mse)
-        else:
-            bad += 1
-        save_checkpoint(out / "last.pt", kind="steering", model_name=args.model,
-                        model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch,
-                        step=step, best=best, bad_epochs=bad, elapsed_s=timer.elapsed(),
-                        torch_rng=torch.get_rng_state(), args=vars(args))
+        best, bad = checkpoint_epoch(out, val_mse, best, bad, kind="steering",
+                                     model_name=args.model, model=model, opt=opt, epoch=epoch,
+                                     step=step, timer=timer, args=args,
+                                     best_extra={"val_mse": val_mse},
+                                     last_extra={"torch_rng": torch.get_rng_state()})
         plot_curves(csvlog.read(), out / "curves.png", f"{args.model}: MSE",
                     [("train_loss", "train (augmented)"), ("val_mse", "validation")])
         if bad >= args.patience:
@@ -248,14 +229,7 @@ def train(args: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        train(args)
-    except DualdriveError as e:
-        logging.getLogger("dualdrive").error("%s", e)
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli(build_parser(), train, argv)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,5 @@
 """Shared training machinery: LR schedule with an optional wall-clock budget, CSV log, curves,
-checkpoints."""
+checkpoints, resume and early stopping, run set-up and the command-line entry point."""
 from __future__ import annotations
 
 import csv
@@ -7,13 +7,16 @@ import logging
 import math
 import os
 import random
+import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, DualdriveError
+from .logutil import setup_logging
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +35,20 @@ class Schedule:
         self.warm = warmup_frac
         self.final = final_frac
         self.budget = time_budget_s
+
+    @classmethod
+    def for_run(cls, args, n_train: int) -> tuple[int, "Schedule"]:
+        """Steps per epoch (capped by ``--max-steps-per-epoch``) and the schedule for ``--lr``,
+        ``--epochs`` and ``--time-budget-min``."""
+        steps_per_epoch = -(-n_train // args.batch_size)
+        if args.max_steps_per_epoch:
+            steps_per_epoch = min(steps_per_epoch, args.max_steps_per_epoch)
+        sched = cls(args.lr, steps_per_epoch * args.epochs,
+                    time_budget_s=args.time_budget_min * 60 if args.time_budget_min else None)
+        return steps_per_epoch, sched
+
+    def done(self, step: int, elapsed_s: float) -> bool:
+        return self.progress(step, elapsed_s) >= 1.0
 
     def progress(self, step: int, elapsed_s: float) -> float:
         p = step / self.total
@@ -61,6 +78,25 @@ def setup_threads(n: int | None) -> None:
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     torch.set_num_threads(max(1, int(n or 1)))
+
+
+def start_run(args, out: Path, log: logging.Logger) -> None:
+    """Create the run directory, log to the console and <out>/train.log, set the torch threads and
+    the seeds, and log the arguments."""
+    out.mkdir(parents=True, exist_ok=True)
+    setup_logging(args.verbose, str(out / "train.log"))
+    setup_threads(args.threads)
+    seed_everything(args.seed)
+    log.info("args: %s", vars(args))
+
+
+def batches(steps: int, desc: str, *, no_progress: bool):
+    """The batch indices of one epoch, with a tqdm progress bar unless ``no_progress``."""
+    it = range(steps)
+    if not no_progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc=desc, unit="batch", mininterval=5.0)
+    return it
 
 
 class CsvLog:
@@ -133,6 +169,49 @@ def load_checkpoint(path: Path, *, kind: str, model_name: str | None = None) -> 
         raise CheckpointError(f"{path}: checkpoint is for model {ck.get('model_name')!r}, "
                               f"expected {model_name!r}")
     return ck
+
+
+def resume_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, *,
+                      kind: str, model_name: str) -> tuple[dict, int, int, float, int, float]:
+    """Restore the model and optimizer from ``last.pt``; returns the checkpoint and the start
+    epoch, step, best score, epochs without improvement and elapsed seconds to go on from."""
+    ck = load_checkpoint(path, kind=kind, model_name=model_name)
+    model.load_state_dict(ck["model"])
+    opt.load_state_dict(ck["optimizer"])
+    return (ck, ck["epoch"] + 1, ck["step"], ck["best"], ck["bad_epochs"],
+            ck.get("elapsed_s", 0.0))
+
+
+def checkpoint_epoch(out: Path, score: float, best: float, bad: int, *, kind: str,
+                     model_name: str, model: torch.nn.Module, opt: torch.optim.Optimizer,
+                     epoch: int, step: int, timer: "Timer", args, best_extra: dict,
+                     last_extra: dict) -> tuple[float, int]:
+    """End of an epoch: a score below ``best`` (by more than 1e-6) writes best.pt and resets the
+    epochs without improvement, else they grow by one; last.pt is always written. Returns the new
+    (best, bad)."""
+    if score < best - 1e-6:
+        best, bad = score, 0
+        save_checkpoint(out / "best.pt", kind=kind, model_name=model_name,
+                        model=model.state_dict(), epoch=epoch, **best_extra)
+    else:
+        bad += 1
+    save_checkpoint(out / "last.pt", kind=kind, model_name=model_name,
+                    model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch,
+                    step=step, best=best, bad_epochs=bad, elapsed_s=timer.elapsed(),
+                    **last_extra, args=vars(args))
+    return best, bad
+
+
+def run_cli(parser, train: Callable, argv: list[str] | None) -> int:
+    """Parse ``argv`` and train; a DualdriveError is logged and printed, exit status 2."""
+    args = parser.parse_args(argv)
+    try:
+        train(args)
+    except DualdriveError as e:
+        logging.getLogger("dualdrive").error("%s", e)
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
 
 
 class Timer:
