@@ -138,6 +138,9 @@ fn rendering_does_not_change_the_world_or_later_frames() {
             never.ground_truth().lateral_offset_m,
             "{cond}: rendering changed the drive"
         );
-        assert!(last_often == last_never, "{cond}: earlier renders changed a later frame");
+        assert!(
+            last_often == last_never,
+            "{cond}: earlier renders changed a later frame"
+        );
     }
 }
