@@ -232,13 +232,7 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init("info", false);
     let cli = Cli::parse();
     if let Err(e) = run(&cli) {
         tracing::error!("{e:#}");

@@ -187,12 +187,7 @@ struct BenchArgs {
 }
 
 fn main() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init("info", false);
     let cli = Cli::parse();
     let res = match cli.cmd {
         Cmd::Collect(a) => collect(a),

@@ -650,13 +650,7 @@ fn print_summary(run_dir: &Path, restarts: &BTreeMap<&str, u32>, wall: f64, outc
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init("info", false);
     let cli = Cli::parse();
     match run(&cli) {
         Ok(true) => {}

@@ -450,13 +450,7 @@ fn run(args: Args) -> Result<()> {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init("info", false);
     if let Err(e) = run(Args::parse()) {
         eprintln!("viewer: error: {e:#}");
         std::process::exit(1);

@@ -98,13 +98,7 @@ fn run(args: Args) -> Result<()> {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn,enigo=off")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
+    logging::init("warn,enigo=off", false);
     if let Err(e) = run(Args::parse()) {
         eprintln!("os-keys: error: {e:#}");
         std::process::exit(2);
