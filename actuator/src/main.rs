@@ -270,6 +270,100 @@ fn waitset_err(e: impl std::fmt::Debug) -> anyhow::Error {
     anyhow!("iceoryx2 WaitSet: {e:?}")
 }
 
+/// The actuator's wait: spin-then-block around the expected arrival of each input. Frames and
+/// commands come at a steady rate, so one [`schemas::ArrivalPredictor`] per input says when the
+/// next one is due; the wait sleeps in the WaitSet until half the spin budget before it, polls
+/// the inputs for at most the budget (`DUALDRIVE_SPIN_US`, default [`schemas::DEFAULT_SPIN`],
+/// 0 = sleep only), then sleeps again. Never longer than the caller's timeout.
+struct SpinWait {
+    spin: Duration,
+    predictors: [schemas::ArrivalPredictor; 3],
+}
+
+type Pending<'a> = &'a dyn Fn() -> Result<bool, schemas::ReceiveError>;
+
+impl SpinWait {
+    fn from_env() -> Self {
+        let spin = schemas::spin_budget_from_env();
+        if !spin.is_zero() {
+            schemas::set_timer_slack(Duration::from_micros(5));
+        }
+        tracing::info!(
+            spin_us = spin.as_micros() as u64,
+            "input wait: spin-then-block ({} to change, 0 = sleep only)",
+            schemas::SPIN_ENV
+        );
+        Self {
+            spin,
+            predictors: Default::default(),
+        }
+    }
+
+    fn any(inputs: &[Pending<'_>; 3]) -> Result<bool> {
+        for pending in inputs {
+            if pending()? {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    fn wait(
+        &mut self,
+        waitset: &WaitSet<schemas::Ipc>,
+        inputs: [Pending<'_>; 3],
+        timeout: Duration,
+    ) -> Result<()> {
+        let started = std::time::Instant::now();
+        let deadline = started + timeout;
+        let window = self
+            .predictors
+            .iter()
+            .filter_map(|p| p.spin_start(self.spin))
+            .filter(|&start| start + self.spin > started && start < deadline)
+            .min();
+        let mut block = true;
+        let mut caught = false;
+        if let Some(start) = window {
+            if start > started && !Self::any(&inputs)? {
+                waitset
+                    .wait_and_process_once_with_timeout(
+                        |_| CallbackProgression::Continue,
+                        start - started,
+                    )
+                    .map_err(waitset_err)?;
+            }
+            let now = std::time::Instant::now();
+            let end = (start + self.spin).min(deadline);
+            if now < start || Self::any(&inputs)? {
+                block = false;
+            } else if now < end && schemas::spin_until(end, || Self::any(&inputs))? {
+                block = false;
+                caught = true;
+            }
+        }
+        if block && !Self::any(&inputs)? {
+            let left = deadline.saturating_duration_since(std::time::Instant::now());
+            if !left.is_zero() {
+                waitset
+                    .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, left)
+                    .map_err(waitset_err)?;
+            }
+        }
+        let now = std::time::Instant::now();
+        for (predictor, pending) in self.predictors.iter_mut().zip(inputs) {
+            if pending()? {
+                if caught {
+                    predictor.observe(now);
+                } else {
+                    predictor.observe_woken(now, self.spin);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
 fn run(
     cli: &Cli,
     stop: &AtomicBool,
@@ -324,6 +418,7 @@ fn run(
     );
 
     const TICK_NS: u64 = 10_000_000;
+    let mut spin_wait = SpinWait::from_env();
     while !stop.load(Ordering::Relaxed) {
         let now = schemas::monotonic_ns();
         if end.is_some_and(|e| now >= e) {
@@ -339,9 +434,15 @@ fn run(
             .min(period_start + period)
             .min(now + TICK_NS);
         let timeout = Duration::from_nanos(wake.saturating_sub(now).max(200_000));
-        waitset
-            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
-            .map_err(waitset_err)?;
+        spin_wait.wait(
+            &waitset,
+            [
+                &|| frames_in.has_pending(),
+                &|| steer_in.has_pending(),
+                &|| brake_in.has_pending(),
+            ],
+            timeout,
+        )?;
 
         let now = schemas::monotonic_ns();
         let mut inputs = false;

@@ -84,12 +84,30 @@ pub fn distance_thresholds(config: &DecisionConfig, speed_mps: f32) -> (f32, f32
     )
 }
 
+/// How long a brake level is held at least (s) before it may drop: one missed or low-scored
+/// detection of the vehicle ahead must not release the brake for a frame (the brake would
+/// flicker on and off, and the car would not slow down).
+pub const DEFAULT_HOLD_S: f32 = 0.4;
+
+/// Once braking for a vehicle has stopped the car, the brake stays on until the vehicle is
+/// tracked farther away than the start-braking distance (it drove off), or at most this long:
+/// a vehicle right in front can be too close for the detector to see, and releasing then would
+/// roll the car into it.
+pub const STANDSTILL_HOLD_S: f64 = 10.0;
+/// Ego speed (m/s) under which the car counts as stopped.
+const STOPPED_MPS: f32 = 0.5;
+
 /// Decides per frame, keeping the TTC track between frames.
 #[derive(Debug, Clone)]
 pub struct Decider {
     pub config: DecisionConfig,
     pub lane: LaneRegion,
     tracker: Tracker,
+    hold_s: f32,
+    /// (world time, level) of the highest brake level within the hold.
+    held: Option<(f64, f32)>,
+    /// When braking brought the car to a stop (world time).
+    standstill_since: Option<f64>,
 }
 
 impl Decider {
@@ -98,7 +116,56 @@ impl Decider {
             config,
             lane,
             tracker,
+            hold_s: DEFAULT_HOLD_S,
+            held: None,
+            standstill_since: None,
         }
+    }
+
+    /// Sets the brake hold (s); 0 decides every frame on its own.
+    pub fn with_hold(mut self, hold_s: f32) -> Self {
+        self.hold_s = if hold_s.is_finite() {
+            hold_s.max(0.0)
+        } else {
+            0.0
+        };
+        self
+    }
+
+    /// Keeps a car that braking stopped standing until the vehicle ahead drives off.
+    fn standstill(&mut self, time_s: f64, speed_mps: f32, level: f32, distance_m: f32) -> f32 {
+        let stopped = speed_mps.is_finite() && speed_mps < STOPPED_MPS;
+        match self.standstill_since {
+            None => {
+                if stopped && level > 0.0 {
+                    self.standstill_since = Some(time_s);
+                }
+                level
+            }
+            Some(since) => {
+                let (_, d_start) = distance_thresholds(&self.config, 0.0);
+                let drove_off = distance_m.is_finite() && distance_m > d_start;
+                let expired = time_s < since || time_s - since > STANDSTILL_HOLD_S;
+                if drove_off || expired || !stopped {
+                    self.standstill_since = None;
+                    level
+                } else {
+                    1.0
+                }
+            }
+        }
+    }
+
+    /// The frame's level, or the held one while the hold lasts (whichever is higher).
+    fn hold(&mut self, time_s: f64, level: f32) -> f32 {
+        if let Some((t, l)) = self.held {
+            let fresh = time_s >= t && time_s - t < f64::from(self.hold_s);
+            if fresh && l >= level {
+                return l;
+            }
+        }
+        self.held = (level > 0.0).then_some((time_s, level));
+        level
     }
 
     /// `vehicles` are the vehicle detections after NMS; `camera` of this frame; `time_s` the
@@ -163,6 +230,8 @@ impl Decider {
                 decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
             }
         }
+        decision.brake = self.hold(time_s, decision.brake);
+        decision.brake = self.standstill(time_s, speed_mps, decision.brake, track.distance_m);
         decision
     }
 }
@@ -215,6 +284,55 @@ mod tests {
     }
 
     #[test]
+    fn a_missed_detection_does_not_release_the_brake_within_the_hold() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Paper).with_hold(0.4);
+        let confident = car_at(&cam, 10.0, 0.9);
+        assert_eq!(d.decide(&[confident], &cam, 0.0, 15.0).brake, 1.0);
+        // Lost for two frames: still braking.
+        assert_eq!(d.decide(&[], &cam, 0.1, 15.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 0.3, 15.0).brake, 1.0);
+        // Past the hold: released.
+        assert_eq!(d.decide(&[], &cam, 0.45, 15.0).brake, 0.0);
+        // Seen again: braking again, and a new hold starts from that frame.
+        assert_eq!(d.decide(&[confident], &cam, 0.5, 15.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 0.85, 15.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 0.95, 15.0).brake, 0.0);
+    }
+
+    #[test]
+    fn a_car_stopped_by_braking_waits_until_the_vehicle_ahead_drives_off() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Geometric).with_hold(0.0);
+        // Stopped 3 m behind a car: braking.
+        assert_eq!(
+            d.decide(&[car_at(&cam, 3.0, 0.9)], &cam, 0.0, 0.0).brake,
+            1.0
+        );
+        // Too close to be detected any more: the brake stays on.
+        assert_eq!(d.decide(&[], &cam, 0.5, 0.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 5.0, 0.0).brake, 1.0);
+        // It drives off: seen farther than the start distance, released.
+        let mut t = 5.1;
+        let mut last = 1.0;
+        for k in 0..6 {
+            last = d
+                .decide(&[car_at(&cam, 8.0 + k as f32, 0.9)], &cam, t, 0.0)
+                .brake;
+            t += 0.1;
+        }
+        assert_eq!(last, 0.0);
+        // Never seen again: the hold ends after STANDSTILL_HOLD_S.
+        let mut d = decider(BrakeMode::Geometric).with_hold(0.0);
+        assert_eq!(
+            d.decide(&[car_at(&cam, 3.0, 0.9)], &cam, 0.0, 0.0).brake,
+            1.0
+        );
+        assert_eq!(d.decide(&[], &cam, 9.0, 0.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 10.5, 0.0).brake, 0.0);
+    }
+
+    #[test]
     fn thresholds_grow_with_speed() {
         let c = DecisionConfig::default();
         assert_eq!(distance_thresholds(&c, 0.0), (3.0, 4.5));
@@ -225,7 +343,8 @@ mod tests {
     #[test]
     fn paper_mode_brakes_on_a_confident_in_lane_vehicle_only() {
         let cam = camera();
-        let mut d = decider(BrakeMode::Paper);
+        // Every frame on its own (the hold is tested below).
+        let mut d = decider(BrakeMode::Paper).with_hold(0.0);
         let confident = car_at(&cam, 10.0, 0.9);
         let decision = d.decide(&[confident], &cam, 0.0, 15.0);
         assert_eq!(decision.brake, 1.0);

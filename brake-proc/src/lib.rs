@@ -6,12 +6,14 @@ pub mod decide;
 pub mod detect;
 pub mod geometry;
 pub mod lane;
+pub mod publish;
 pub mod ttc;
 
 pub use decide::{Decider, Decision, DecisionConfig};
 pub use detect::{generate_anchors, Anchor, BoxF, Detection, PostConfig, Postprocessor};
 pub use geometry::{Camera, EstimateConfig};
 pub use lane::LaneRegion;
+pub use publish::{detection_list, lane_polygon};
 pub use ttc::{TrackConfig, Tracker};
 
 /// Class names that count as vehicles by default.

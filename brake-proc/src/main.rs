@@ -3,7 +3,8 @@
 //! Waits for frames in an iceoryx2 WaitSet, always takes the newest one (counting the frames it
 //! never looked at), runs the detector (exported without NMS) with tract, decodes and suppresses
 //! boxes in Rust, keeps in-lane vehicles and decides the brake in the paper's or the geometric
-//! mode. Publishes one `BrakeCommand` per processed frame.
+//! mode. Publishes one `BrakeCommand` per processed frame, and one `DetectionList` (the boxes
+//! after NMS with in-lane flags and distances, plus the ego-lane polygon) for the viewer.
 
 #[cfg(test)]
 use std::path::Path;
@@ -14,8 +15,9 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use brake_proc::ttc::TrackConfig;
 use brake_proc::{
-    generate_anchors, vehicle_mask, Camera, Decider, DecisionConfig, Detection, EstimateConfig,
-    LaneRegion, PostConfig, Postprocessor, Tracker, DEFAULT_VEHICLE_CLASSES,
+    detection_list, generate_anchors, lane_polygon, vehicle_mask, Camera, Decider, DecisionConfig,
+    Detection, EstimateConfig, LaneRegion, PostConfig, Postprocessor, Tracker,
+    DEFAULT_VEHICLE_CLASSES,
 };
 use clap::Parser;
 use inference::process::{LoopArgs, Plan};
@@ -24,7 +26,7 @@ use inference::{
     ProcessStats, Service, Task,
 };
 use schemas::text::FixedText;
-use schemas::{BrakeCommand, BrakeMode, CommandStatus, Frame, SCHEMA_VERSION};
+use schemas::{BrakeCommand, BrakeMode, CommandStatus, DetectionList, Frame, SCHEMA_VERSION};
 
 const DEFAULT_MODEL: &str = "models/detector.onnx";
 
@@ -426,6 +428,14 @@ fn run(args: Args) -> Result<()> {
     let mode = decider.config.mode;
     let mut detections: Vec<Detection> = Vec::with_capacity(256);
     let mut warned = 0u64;
+    // The boxes go out on their own topic (for the viewer), from a node of their own: the
+    // braking data path stays one BrakeCommand per frame.
+    let boxes_node = schemas::create_node(&format!("{}-detections", args.node_name))
+        .context("cannot start iceoryx2 for the detections topic")?;
+    let boxes_out = schemas::detections(&boxes_node)
+        .and_then(|t| t.publisher())
+        .context("cannot open the detections topic")?;
+    let mut boxes_warned = 0u64;
     serve(
         &service,
         &mut Stats::new(),
@@ -439,7 +449,7 @@ fn run(args: Args) -> Result<()> {
             )
         },
         |frame, skipped, stats| {
-            process_frame(
+            let command = process_frame(
                 frame,
                 skipped,
                 &mut detector,
@@ -449,7 +459,18 @@ fn run(args: Args) -> Result<()> {
                 stats,
                 &mut warned,
                 &mut detections,
-            )
+            );
+            let list = detections_of(frame, &command, &detections, &decider, &args);
+            if let Err(e) = boxes_out.send(list) {
+                boxes_warned += 1;
+                if inference::process::worth_logging(boxes_warned) {
+                    tracing::warn!(
+                        occurrence = boxes_warned,
+                        "cannot publish the detections: {e}"
+                    );
+                }
+            }
+            command
         },
     )
 }
@@ -535,6 +556,34 @@ fn process_frame(
         "brake command"
     );
     command
+}
+
+/// The detection list of a processed frame: the boxes of `vehicles` (after NMS) when the
+/// command is valid, none when the frame was unusable; always the lane polygon.
+fn detections_of(
+    frame: &Frame,
+    command: &BrakeCommand,
+    vehicles: &[Detection],
+    decider: &Decider,
+    args: &Args,
+) -> DetectionList {
+    let mut list = if command.status == CommandStatus::Valid {
+        detection_list(
+            vehicles,
+            &decider.lane,
+            &frame_camera(frame, args),
+            &decider.config.estimate,
+        )
+    } else {
+        DetectionList {
+            lane_polygon: lane_polygon(&decider.lane),
+            ..DetectionList::default()
+        }
+    };
+    list.frame_seq = frame.seq;
+    list.frame_capture_ns = frame.capture_ns;
+    list.publish_ns = schemas::monotonic_ns();
+    list
 }
 
 /// Prepares the frame, runs the detector and post-processes; a NaN/inf in the outputs makes the
@@ -704,6 +753,48 @@ mod tests {
         // Known but unusable (zero focal length): the flags again.
         frame.camera.fx = 0.0;
         assert_eq!(frame_camera(&frame, &args), fallback);
+    }
+
+    #[test]
+    fn the_detection_list_carries_the_box_and_the_lane() {
+        let model = detector_file("list.onnx", 6.0);
+        let args =
+            Args::try_parse_from(["brake-proc", "--model", model.to_str().unwrap()]).unwrap();
+        let (lane, decision, track) = check_args(&args).unwrap();
+        let mut detector = load_detector(&args).unwrap();
+        let mut decider = Decider::new(decision, lane, Tracker::new(track));
+        let mut detections = Vec::new();
+        let frame = rgb_frame(7);
+        let cmd = process_frame(
+            &frame,
+            0,
+            &mut detector,
+            &mut decider,
+            &args,
+            FixedText::new("m"),
+            &mut Stats::new(),
+            &mut 0,
+            &mut detections,
+        );
+        let list = detections_of(&frame, &cmd, &detections, &decider, &args);
+        assert_eq!(
+            (list.version, list.frame_seq, list.count),
+            (SCHEMA_VERSION, 7, 1)
+        );
+        let b = list.boxes()[0];
+        // The anchor at the centre, size 0.3: (0.35, 0.35)-(0.65, 0.65), a car in the lane.
+        for (got, want) in [(b.x0, 0.35), (b.y0, 0.35), (b.x1, 0.65), (b.y1, 0.65)] {
+            assert!((got - want).abs() < 1e-3, "{b:?}");
+        }
+        assert_eq!((b.class, b.in_lane), (1, 1));
+        assert!(b.score > 0.99 && b.distance_m.is_finite(), "{b:?}");
+        assert_eq!(list.lane_polygon, lane_polygon(&LaneRegion::default()));
+        // An unusable frame: no boxes, the lane still there.
+        let mut bad = cmd;
+        bad.status = CommandStatus::Invalid;
+        let list = detections_of(&frame, &bad, &detections, &decider, &args);
+        assert_eq!(list.count, 0);
+        assert_eq!(list.lane_polygon, lane_polygon(&LaneRegion::default()));
     }
 
     #[test]

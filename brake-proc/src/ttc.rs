@@ -94,6 +94,30 @@ impl Tracker {
         Some(((mean_d + slope * (t - mean_t)) as f32, slope as f32))
     }
 
+    /// The track's prediction at `time_s` without a measurement, NONE when the track is empty
+    /// or too short to predict from.
+    fn coast(&self, time_s: f64) -> TrackState {
+        if self.samples.len() < self.config.min_samples {
+            return TrackState::NONE;
+        }
+        match self.fit(time_s) {
+            Some((predicted, slope)) => {
+                let distance = predicted.max(0.0);
+                let closing = -slope;
+                TrackState {
+                    distance_m: distance,
+                    closing_mps: closing,
+                    ttc_s: if closing > self.config.min_closing_mps {
+                        distance / closing
+                    } else {
+                        f32::INFINITY
+                    },
+                }
+            }
+            None => TrackState::NONE,
+        }
+    }
+
     /// Feeds one frame: `time_s` (world time) and the nearest in-lane distance, if any.
     pub fn update(&mut self, time_s: f64, distance_m: Option<f32>) -> TrackState {
         if let Some(last) = self.last_time {
@@ -102,8 +126,10 @@ impl Tracker {
             }
         }
         let Some(d) = distance_m.filter(|d| d.is_finite() && *d > 0.0) else {
-            // Keep the track through a short miss; the gap check above ends it later.
-            return TrackState::NONE;
+            // A short miss (the detector lost the vehicle for a frame or two, common for small
+            // distant boxes) coasts on the track's prediction, so braking does not flicker
+            // off; the gap check above ends the track after `max_gap_s`.
+            return self.coast(time_s);
         };
         let predicted = self
             .fit(time_s)
@@ -209,5 +235,28 @@ mod tests {
         // No vehicle: NaN distance, infinite TTC.
         let state = t.update(5.1, None);
         assert!(state.distance_m.is_nan() && state.ttc_s.is_infinite());
+    }
+
+    #[test]
+    fn a_short_miss_coasts_on_the_prediction_and_a_long_one_ends_the_track() {
+        let mut t = Tracker::new(TrackConfig::default());
+        // Closing at 10 m/s from 30 m, 10 frames per second.
+        let mut last = TrackState::NONE;
+        for i in 0..5 {
+            last = t.update(i as f64 * 0.1, Some(30.0 - i as f32));
+        }
+        assert!((last.closing_mps - 10.0).abs() < 0.5, "{last:?}");
+        let coast = t.update(0.5, None);
+        assert!((coast.distance_m - 25.0).abs() < 0.5, "{coast:?}");
+        assert!(
+            coast.ttc_s.is_finite() && (coast.ttc_s - 2.5).abs() < 0.3,
+            "{coast:?}"
+        );
+        // Past max_gap_s without a measurement: no track.
+        let gone = t.update(1.2, None);
+        assert!(
+            gone.distance_m.is_nan() && gone.ttc_s.is_infinite(),
+            "{gone:?}"
+        );
     }
 }

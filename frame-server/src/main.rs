@@ -133,6 +133,10 @@ struct Cli {
     /// Write a JSON summary of the run here at exit (frames, and the drive's statistics).
     #[arg(long)]
     summary: Option<PathBuf>,
+    /// Simulator: write one CSV row per world tick here (lateral offset, speed, keys applied,
+    /// takeover, lead vehicle gap, interventions); `eval` plots it.
+    #[arg(long)]
+    trace: Option<PathBuf>,
     /// Write a PNG strip of the drive here at exit (a few frames side by side).
     #[arg(long)]
     strip: Option<PathBuf>,
@@ -203,6 +207,7 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
                 lockstep_timeout: Duration::from_millis(cli.lockstep_timeout_ms.max(1)),
                 warmup: Duration::from_secs_f64(cli.warmup_s.clamp(0.0, 3600.0)),
                 key_deadline: Duration::from_millis(cli.key_deadline_ms),
+                trace: cli.trace.clone(),
             };
             Box::new(
                 SimSource::new(node, spec_of(cli)?, opts).context("cannot start the simulator")?,

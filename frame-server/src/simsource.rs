@@ -9,6 +9,9 @@
 //! - `realtime`: the server ticks at `--fps`; each tick applies the newest key state (released
 //!   when it is older than the key deadline, e.g. a dead actuator), steps, renders.
 
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
 use std::time::Duration;
 
 use schemas::{ActuatorMode, CameraIntrinsics, KeyState, PixelFormat, SourceKind};
@@ -40,6 +43,72 @@ pub struct SimOptions {
     pub warmup: Duration,
     /// In realtime, a key state older than this is treated as "no key down".
     pub key_deadline: Duration,
+    /// Write one CSV row per world tick here (offset, speed, keys, lead vehicle, ...).
+    pub trace: Option<PathBuf>,
+}
+
+/// A brake event (a run of ticks with space held) was needed when, during it, a vehicle ahead
+/// in the ego lane came closer than this time-to-collision ...
+const NEEDED_TTC_S: f32 = 4.0;
+/// ... or than this time headway (gap / ego speed), or this gap.
+const NEEDED_HEADWAY_S: f32 = 1.0;
+const NEEDED_GAP_M: f32 = 6.0;
+/// Space duty above this counts as braking.
+const BRAKING_DUTY: f32 = 0.05;
+
+const TRACE_HEADER: &str = "tick,time_s,lateral_offset_m,heading_error_rad,speed_mps,wheel,w,a,s,d,space,takeover,lead_gap_m,lead_speed_mps,expert_brake,interventions,collisions\n";
+
+/// Brake events split by the world's ground truth.
+#[derive(Debug, Default, Clone, Copy)]
+struct BrakeEvents {
+    needed: u32,
+    false_alarms: u32,
+    braking_ticks: u64,
+    /// The event in progress: whether any of its ticks needed braking.
+    open: Option<bool>,
+}
+
+impl BrakeEvents {
+    fn tick(&mut self, braking: bool, needed_now: bool) {
+        match (self.open, braking) {
+            (None, true) => self.open = Some(needed_now),
+            (Some(n), true) => self.open = Some(n || needed_now),
+            (Some(n), false) => {
+                self.close(n);
+            }
+            (None, false) => {}
+        }
+        if braking {
+            self.braking_ticks += 1;
+        }
+    }
+    fn close(&mut self, needed: bool) {
+        if needed {
+            self.needed += 1;
+        } else {
+            self.false_alarms += 1;
+        }
+        self.open = None;
+    }
+    /// Counts with the event in progress closed.
+    fn totals(&self) -> (u32, u32) {
+        let mut t = *self;
+        if let Some(n) = t.open {
+            t.close(n);
+        }
+        (t.needed, t.false_alarms)
+    }
+}
+
+/// p-th percentile (0..=100) of `v` (nearest rank), 0 when empty.
+fn percentile(v: &[f32], p: f64) -> f32 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let rank = ((p / 100.0) * s.len() as f64).ceil().max(1.0) as usize;
+    s[rank.min(s.len()) - 1]
 }
 
 pub struct SimSource {
@@ -57,6 +126,11 @@ pub struct SimSource {
     stale_keys: u64,
     sum_abs_offset: f64,
     max_abs_offset: f32,
+    /// |lateral offset| of every tick the pilot drove (not the human's takeovers).
+    abs_offsets: Vec<f32>,
+    sum_speed: f64,
+    brake_events: BrakeEvents,
+    trace: Option<(PathBuf, BufWriter<File>)>,
     last_seq: u64,
     /// During the lockstep warm-up the world stands still: its frame is rendered once and
     /// republished, so the drive after warm-up does not depend on how long the models took.
@@ -97,6 +171,18 @@ impl SimSource {
             cfg.speed_limit_mps = v;
         }
         let world = sim::World::new(cfg).map_err(sim_err)?;
+        let trace = match &opts.trace {
+            Some(path) => {
+                let mut w = File::create(path).map(BufWriter::new).map_err(|e| {
+                    SourceError::Sim(format!("cannot create the trace {}: {e}", path.display()))
+                })?;
+                w.write_all(TRACE_HEADER.as_bytes()).map_err(|e| {
+                    SourceError::Sim(format!("cannot write the trace {}: {e}", path.display()))
+                })?;
+                Some((path.clone(), w))
+            }
+            None => None,
+        };
         let keys_in = schemas::key_state(node)
             .and_then(|t| t.subscriber())
             .map_err(|e| SourceError::Ipc(e.to_string()))?;
@@ -115,6 +201,10 @@ impl SimSource {
             stale_keys: 0,
             sum_abs_offset: 0.0,
             max_abs_offset: 0.0,
+            abs_offsets: Vec::new(),
+            sum_speed: 0.0,
+            brake_events: BrakeEvents::default(),
+            trace,
             last_seq: 0,
             still_frame: Vec::new(),
         })
@@ -156,6 +246,10 @@ impl SimSource {
     }
 
     fn step(&mut self, input: sim::DriverInput) {
+        // Whether the pilot or the human (after an intervention) drives this tick.
+        let pilot = !self.world.in_takeover();
+        let lead = self.world.lead_gap();
+        let speed0 = self.world.ground_truth().speed_mps;
         self.world.step(&input, self.dt());
         self.ticks += 1;
         let gt = self.world.ground_truth();
@@ -163,6 +257,67 @@ impl SimSource {
         if off.is_finite() {
             self.sum_abs_offset += off as f64;
             self.max_abs_offset = self.max_abs_offset.max(off);
+            if pilot {
+                self.abs_offsets.push(off);
+            }
+        }
+        if gt.speed_mps.is_finite() {
+            self.sum_speed += gt.speed_mps as f64;
+        }
+        let duty = match input {
+            sim::DriverInput::Keys { duty } => duty,
+            _ => [0.0; 5],
+        };
+        let needed_now = lead.is_some_and(|(gap, lead_v)| {
+            let v = speed0.max(0.0);
+            let closing = v - lead_v;
+            (closing > 0.1 && gap / closing < NEEDED_TTC_S)
+                || gap < NEEDED_GAP_M
+                || (v > 1.0 && gap / v < NEEDED_HEADWAY_S)
+        });
+        if pilot {
+            self.brake_events.tick(duty[4] > BRAKING_DUTY, needed_now);
+        }
+        if let Some((path, w)) = self.trace.as_mut() {
+            let stats = self.world.stats();
+            let (_, _, expert_brake) = self.world.expert_controls();
+            let (gap, lead_v) = lead.unwrap_or((f32::NAN, f32::NAN));
+            let row = format!(
+                "{},{:.4},{:.4},{:.5},{:.3},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{:.2},{:.2},{:.3},{},{}\n",
+                gt.tick,
+                gt.time_s,
+                gt.lateral_offset_m,
+                gt.heading_error_rad,
+                gt.speed_mps,
+                gt.steering,
+                duty[0],
+                duty[1],
+                duty[2],
+                duty[3],
+                duty[4],
+                u8::from(!pilot),
+                gap,
+                lead_v,
+                expert_brake,
+                stats.interventions,
+                stats.collisions,
+            );
+            if let Err(e) = w.write_all(row.as_bytes()) {
+                tracing::error!(
+                    "cannot write the trace {}: {e}; tracing stops",
+                    path.display()
+                );
+                self.trace = None;
+            }
+        }
+    }
+
+    /// Flushes the trace file (also done on drop).
+    pub fn flush_trace(&mut self) {
+        if let Some((path, w)) = self.trace.as_mut() {
+            if let Err(e) = w.flush() {
+                tracing::error!("cannot flush the trace {}: {e}", path.display());
+            }
         }
     }
 
@@ -191,6 +346,12 @@ impl SimSource {
 
     pub fn stats(&self) -> sim::DriveStats {
         self.world.stats()
+    }
+}
+
+impl Drop for SimSource {
+    fn drop(&mut self) {
+        self.flush_trace();
     }
 }
 
@@ -299,7 +460,14 @@ impl Source for SimSource {
 
     fn summary(&self) -> serde_json::Value {
         let s = self.world.stats();
+        let (needed, false_alarms) = self.brake_events.totals();
         json!({
+            "takeover_s": s.takeover_s,
+            "p95_abs_lateral_offset_m": percentile(&self.abs_offsets, 95.0),
+            "mean_speed_mps": if self.ticks > 0 { self.sum_speed / self.ticks as f64 } else { 0.0 },
+            "brake_events_needed": needed,
+            "brake_events_false": false_alarms,
+            "braking_s": self.brake_events.braking_ticks as f64 * self.dt(),
             "scene": self.opts.scene,
             "seed": self.opts.seed,
             "clock": format!("{:?}", self.opts.clock).to_lowercase(),
@@ -323,5 +491,38 @@ impl Source for SimSource {
             "world {:.1} s, {:.0} m, {} interventions, {} collisions, autonomy {:.1}%, lockstep timeouts {}",
             s.elapsed_s, s.distance_m, s.interventions, s.collisions, s.autonomy_pct, self.lockstep_timeouts
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn brake_events_are_split_by_whether_any_tick_needed_braking() {
+        let mut e = BrakeEvents::default();
+        // A false alarm: 3 ticks of braking, never needed.
+        for _ in 0..3 {
+            e.tick(true, false);
+        }
+        e.tick(false, false);
+        // A needed event: needed only in its middle tick.
+        e.tick(true, false);
+        e.tick(true, true);
+        e.tick(true, false);
+        e.tick(false, true);
+        // One still open at the end, needed.
+        e.tick(true, true);
+        assert_eq!(e.totals(), (2, 1));
+        assert_eq!(e.braking_ticks, 7);
+    }
+
+    #[test]
+    fn percentile_is_nearest_rank() {
+        let v: Vec<f32> = (1..=100).map(|x| x as f32).collect();
+        assert_eq!(percentile(&v, 95.0), 95.0);
+        assert_eq!(percentile(&v, 100.0), 100.0);
+        assert_eq!(percentile(&[], 95.0), 0.0);
+        assert_eq!(percentile(&[3.0], 50.0), 3.0);
     }
 }

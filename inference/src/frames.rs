@@ -1,6 +1,9 @@
 //! The frame loop both model processes share: sleep in an iceoryx2 WaitSet on the frame topic's
-//! listener (no busy polling) plus a periodic wake for shutdown checks and summaries, always take
-//! the newest frame, and count the frames never looked at.
+//! listener (no unbounded busy polling) plus a periodic wake for shutdown checks and summaries,
+//! always take the newest frame, and count the frames never looked at. Once frames come at a
+//! steady rate the loop spins for a short budget across each expected arrival
+//! (`DUALDRIVE_SPIN_US`, default [`schemas::DEFAULT_SPIN`], 0 = off) so the frame is taken
+//! without the wake-up latency of a sleeping process.
 
 use std::fmt::{Debug, Display};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -9,7 +12,8 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use iceoryx2::prelude::*;
 use schemas::{
-    BrakeCommand, Frame, Inbox, Ipc, IpcNode, OpenError, ReceiveError, SteerCommand, Topic,
+    ArrivalPredictor, BrakeCommand, Frame, Inbox, Ipc, IpcNode, OpenError, ReceiveError,
+    SteerCommand, Topic,
 };
 
 use crate::{Every, LatencyWindow, Summary};
@@ -59,13 +63,39 @@ pub enum Wake<'a> {
     Tick,
 }
 
-/// Runs until `running` turns false (checked at least every `tick`) or `handle` fails.
+/// Runs until `running` turns false (checked at least every `tick`) or `handle` fails; sleeps in
+/// the WaitSet without spinning (see [`run_frame_loop_spin`]).
 pub fn run_frame_loop<E: Debug + Display>(
     inbox: &Inbox<Frame>,
     tick: Duration,
     running: &AtomicBool,
-    mut handle: impl FnMut(Wake<'_>) -> Result<(), E>,
+    handle: impl FnMut(Wake<'_>) -> Result<(), E>,
 ) -> Result<(), FrameLoopError<E>> {
+    run_frame_loop_spin(inbox, tick, Duration::ZERO, running, handle).map(|_| ())
+}
+
+/// How the spin-then-block wait did over a whole run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct SpinReport {
+    /// Frames that arrived while spinning (no wake-up paid).
+    pub caught: u64,
+    /// Frames found after a wake-up (early, late, or while the process was busy).
+    pub woken: u64,
+}
+
+/// Like [`run_frame_loop`], with a spin-then-block wait ([`Inbox::wait_expected`]) when `spin`
+/// is not zero: once the frames arrive at a steady rate, the loop sleeps until `spin / 2` before
+/// the next expected frame, polls the subscriber for at most `spin` across the expected arrival
+/// (so a frame that arrives then is taken without the sleeping receiver's wake-up latency, ~60 µs
+/// on a VM), and then sleeps in the WaitSet again. CPU use is bounded by `spin` per frame (100 µs at
+/// 30 fps is 0.3% of a core); frames that come early or late are woken as before.
+pub fn run_frame_loop_spin<E: Debug + Display>(
+    inbox: &Inbox<Frame>,
+    tick: Duration,
+    spin: Duration,
+    running: &AtomicBool,
+    mut handle: impl FnMut(Wake<'_>) -> Result<(), E>,
+) -> Result<SpinReport, FrameLoopError<E>> {
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
@@ -83,11 +113,20 @@ pub fn run_frame_loop<E: Debug + Display>(
             what: "the periodic wake",
             detail: format!("{e:?}"),
         })?;
+    if !spin.is_zero() {
+        // The last stretch before a spin window is a precise sleep.
+        schemas::set_timer_slack(Duration::from_micros(5));
+    }
+    let mut predictor = ArrivalPredictor::new();
     let mut skips = SkipCounter::default();
     while running.load(Ordering::SeqCst) {
-        waitset
-            .wait_and_process_once(|_| CallbackProgression::Stop)
-            .map_err(|e| FrameLoopError::Wait(format!("{e:?}")))?;
+        if spin.is_zero() {
+            waitset
+                .wait_and_process_once(|_| CallbackProgression::Stop)
+                .map_err(|e| FrameLoopError::Wait(format!("{e:?}")))?;
+        } else {
+            inbox.wait_expected(&waitset, &mut predictor, spin, tick)?;
+        }
         if !running.load(Ordering::SeqCst) {
             break;
         }
@@ -100,7 +139,9 @@ pub fn run_frame_loop<E: Debug + Display>(
             None => handle(Wake::Tick).map_err(FrameLoopError::Handler)?,
         }
     }
-    Ok(())
+    let (caught, woken) = predictor.counts();
+    let report = SpinReport { caught, woken };
+    Ok(report)
 }
 
 /// The counters both model processes keep for their periodic summary: frames processed, skipped
@@ -275,9 +316,16 @@ pub fn serve<C: Published, S: ProcessStats>(
     // The first window starts when the process is ready, not when `stats` was made.
     stats.frames().window_start = Instant::now();
     let mut summary = summary_timer(service.summary_secs);
-    run_frame_loop(
+    let spin = schemas::spin_budget_from_env();
+    tracing::info!(
+        spin_us = spin.as_micros() as u64,
+        "frame wait: spin-then-block ({} to change, 0 = sleep only)",
+        schemas::SPIN_ENV
+    );
+    let report = run_frame_loop_spin(
         &frames,
         Duration::from_millis(service.tick_ms.max(1)),
+        spin,
         &running,
         |wake| -> anyhow::Result<()> {
             if let Wake::Frame { frame, skipped } = wake {
@@ -294,6 +342,12 @@ pub fn serve<C: Published, S: ProcessStats>(
         },
     )?;
     stats.log();
+    tracing::info!(
+        spin_us = spin.as_micros() as u64,
+        caught = report.caught,
+        woken = report.woken,
+        "spin-then-block: frames caught while spinning"
+    );
     tracing::info!("{} stopped", service.name);
     Ok(())
 }

@@ -9,10 +9,12 @@
 //! the actuator reads all three and publishes `actuator/state` and `keys` (the latter is what the
 //! simulator reads back, exactly where a real game would receive key presses).
 
+pub mod detections;
 pub mod messages;
 pub mod services;
 pub mod text;
 
+pub use detections::*;
 pub use messages::*;
 pub use services::*;
 

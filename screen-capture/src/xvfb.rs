@@ -364,3 +364,67 @@ impl TestWindow {
         Ok(())
     }
 }
+
+/// Gives the keyboard focus to the top-level window titled `title` (exact title first, else the
+/// one window whose title contains it), as a window manager would when the user clicks it: X
+/// key events (XTest included) then go to that window. Returns the window id.
+pub fn focus_window(display: &str, title: &str) -> Result<u64, String> {
+    use x11rb::protocol::xproto::{ConnectionExt, InputFocus};
+    let cap = crate::x11::X11Capture::open(Some(display), &crate::Target::Screen).map_err(s)?;
+    let id = crate::pick_window(title, &cap.list_windows().map_err(s)?).map_err(s)?;
+    let (conn, _) = x11rb::connect(Some(display)).map_err(s)?;
+    conn.set_input_focus(InputFocus::POINTER_ROOT, id as u32, x11rb::CURRENT_TIME)
+        .map_err(s)?
+        .check()
+        .map_err(s)?;
+    Ok(id)
+}
+
+/// Asks the X server which keys are down right now (`QueryKeymap`): the server's own key
+/// state, whichever client pressed them (XTest included), for checking that no key stays held.
+pub struct KeyProbe {
+    conn: x11rb::rust_connection::RustConnection,
+    min_keycode: u8,
+    max_keycode: u8,
+}
+
+impl KeyProbe {
+    pub fn connect(display: &str) -> Result<Self, String> {
+        use x11rb::connection::Connection;
+        let (conn, _) = x11rb::connect(Some(display)).map_err(s)?;
+        let (min_keycode, max_keycode) = (conn.setup().min_keycode, conn.setup().max_keycode);
+        Ok(Self {
+            conn,
+            min_keycode,
+            max_keycode,
+        })
+    }
+
+    /// For each of `keysyms`, whether any keycode that carries it is down. The keyboard map is
+    /// read on every call, so keycodes an XTest client remapped on the fly are seen too.
+    pub fn down(&self, keysyms: &[u32]) -> Result<Vec<bool>, String> {
+        use x11rb::protocol::xproto::ConnectionExt;
+        let count = self.max_keycode - self.min_keycode + 1;
+        let map_cookie = self
+            .conn
+            .get_keyboard_mapping(self.min_keycode, count)
+            .map_err(s)?;
+        let keys_cookie = self.conn.query_keymap().map_err(s)?;
+        let map = map_cookie.reply().map_err(s)?;
+        let pressed = keys_cookie.reply().map_err(s)?.keys;
+        let per = map.keysyms_per_keycode.max(1) as usize;
+        let mut out = vec![false; keysyms.len()];
+        for (i, syms) in map.keysyms.chunks(per).enumerate() {
+            let code = self.min_keycode as usize + i;
+            if pressed[code / 8] & (1 << (code % 8)) == 0 {
+                continue;
+            }
+            for (o, want) in out.iter_mut().zip(keysyms) {
+                if syms.contains(want) {
+                    *o = true;
+                }
+            }
+        }
+        Ok(out)
+    }
+}

@@ -12,6 +12,7 @@ use sim::{CameraConfig, Condition, PixelLayout, Scenario, World, WorldConfig};
 
 mod drive;
 mod hud;
+mod window;
 
 #[derive(Parser)]
 #[command(
@@ -41,6 +42,10 @@ enum Cmd {
     Mirror(MirrorArgs),
     /// Drive yourself in a window: W/A/S/D steer and pedals, space handbrake, R toggles recording, Esc quits.
     Drive(drive::DriveArgs),
+    /// The world as a game in a real window driven by the real keyboard (W/A/S/D/space) on the
+    /// wall clock, 30 ticks/s: the camera image only, for screen capture + OS keys (the paper's
+    /// loop); writes a JSON summary (--summary) on exit, SIGTERM included.
+    Window(window::WindowArgs),
     /// Frames per second of the renderer on one core in the busiest city-night-rain scene.
     Bench(BenchArgs),
 }
@@ -112,6 +117,13 @@ struct CollectArgs {
     /// Strength of the expert's steering noise injection (0 = none); the recoveries are data.
     #[arg(long, default_value_t = 1.0)]
     noise: f32,
+    /// The expert's speed limit on highways in m/s (default: the world's, 27). Record at the
+    /// speed the pilot will cruise at: the steering a curve needs depends on the speed.
+    #[arg(long)]
+    highway_speed_limit: Option<f32>,
+    /// The expert's speed limit in the city in m/s (default: the world's, 13).
+    #[arg(long)]
+    city_speed_limit: Option<f32>,
 }
 
 #[derive(Args)]
@@ -196,6 +208,7 @@ fn main() {
         Cmd::Balance(a) => balance(a),
         Cmd::Mirror(a) => mirror(a),
         Cmd::Drive(a) => drive::run(a),
+        Cmd::Window(a) => window::run(a),
         Cmd::Bench(a) => bench(a),
     };
     if let Err(e) = res {
@@ -278,6 +291,13 @@ fn collect(a: CollectArgs) -> Result<()> {
         cfg.traffic = a.traffic;
         cfg.scenario = scenario;
         cfg.expert_noise = a.noise;
+        let limit = match cond.road {
+            sim::Road::Highway => a.highway_speed_limit,
+            sim::Road::City => a.city_speed_limit,
+        };
+        if let Some(v) = limit {
+            cfg.speed_limit_mps = v;
+        }
         let mut world =
             World::new(cfg).with_context(|| format!("building the world for {cond}"))?;
         let id = writer.begin_drive(DriveInfo {

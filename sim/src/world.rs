@@ -22,6 +22,11 @@ pub struct WorldConfig {
     pub speed_limit_mps: f32,
     /// Strength of the expert's noise injection (0 = clean expert, 1 = default perturbations).
     pub expert_noise: f32,
+    /// After an intervention the human (the clean expert) drives for this long before handing
+    /// back, as the paper's driver did; it is the 6 s each intervention costs in the autonomy
+    /// formula. A failure then counts once, not once per tick while the car is still off the
+    /// lane. 0 hands back at once.
+    pub takeover_s: f32,
 }
 
 impl WorldConfig {
@@ -35,6 +40,7 @@ impl WorldConfig {
             scenario: Scenario::Free,
             speed_limit_mps: default_speed_limit(condition.road),
             expert_noise: 0.0,
+            takeover_s: INTERVENTION_PENALTY_S as f32,
         }
     }
 }
@@ -97,6 +103,8 @@ pub struct DriveStats {
     pub distance_m: f64,
     /// `100 * (1 - interventions * 6 s / elapsed)`, the paper's autonomy, floored at 0.
     pub autonomy_pct: f64,
+    /// World time the human (expert) drove after interventions.
+    pub takeover_s: f64,
 }
 
 /// Noise injection: a yaw-rate pulse (rad/s) added to the applied steering. Yaw rate keeps
@@ -123,6 +131,8 @@ pub struct World {
     noise_rng: Rng,
     next_pulse: f64,
     pulse: Option<Pulse>,
+    /// World time until which the expert drives after an intervention.
+    takeover_until: f64,
 }
 
 /// Largest integration step; `step` splits longer steps into equal parts of at most this.
@@ -151,6 +161,13 @@ impl World {
                 field: "speed_limit_mps",
                 value: cfg.speed_limit_mps.to_string(),
                 reason: "must be 1..=70 m/s",
+            });
+        }
+        if !(cfg.takeover_s.is_finite() && (0.0..=60.0).contains(&cfg.takeover_s)) {
+            return Err(SimError::Config {
+                field: "takeover_s",
+                value: cfg.takeover_s.to_string(),
+                reason: "must be 0..=60 s",
             });
         }
         if !(cfg.expert_noise.is_finite() && (0.0..=3.0).contains(&cfg.expert_noise)) {
@@ -185,6 +202,7 @@ impl World {
             last_boxes: Vec::new(),
             next_pulse: 3.0,
             pulse: None,
+            takeover_until: 0.0,
         })
     }
 
@@ -232,6 +250,19 @@ impl World {
         if !(dt_s.is_finite() && dt_s > 0.0) {
             return;
         }
+        let takeover = self.in_takeover();
+        let human;
+        let input = if takeover {
+            let (steer, throttle, brake) = self.expert_clean();
+            human = DriverInput::Analog {
+                steer: steer as f32,
+                throttle: throttle as f32,
+                brake: brake as f32,
+            };
+            &human
+        } else {
+            input
+        };
         let n = (dt_s / MAX_SUBSTEP_S).ceil().max(1.0) as usize;
         let h = dt_s / n as f64;
         for _ in 0..n {
@@ -250,7 +281,9 @@ impl World {
             self.time += h;
             self.check_collision();
         }
-        if self.lane_offset().abs() > INTERVENTION_OFFSET_M || self.ego.psi.abs() > 0.8 {
+        if takeover {
+            self.stats.takeover_s += dt_s;
+        } else if self.lane_offset().abs() > INTERVENTION_OFFSET_M || self.ego.psi.abs() > 0.8 {
             self.intervene();
         }
         self.tick += 1;
@@ -271,6 +304,7 @@ impl World {
         self.ego.psi = 0.0;
         self.ego.wheel = 0.0;
         self.pulse = None;
+        self.takeover_until = self.time + self.cfg.takeover_s as f64;
         tracing::debug!(time = self.time, "intervention");
     }
 
@@ -289,6 +323,26 @@ impl World {
             self.traffic.relocate(&self.road, i, self.ego.s);
             self.intervene();
         }
+    }
+
+    /// True while the human (the clean expert) drives after an intervention; the driver's
+    /// input is ignored then.
+    pub fn in_takeover(&self) -> bool {
+        self.time < self.takeover_until
+    }
+
+    /// The clean expert's controls for the current state: (steer, throttle, brake), each in
+    /// the ranges of [`DriverInput::Analog`]. Its brake is the reference for "braking was
+    /// needed" in evaluations.
+    pub fn expert_controls(&self) -> (f32, f32, f32) {
+        let (s, t, b) = self.expert_clean();
+        (s as f32, t as f32, b as f32)
+    }
+
+    /// The nearest vehicle ahead in (or merging into) the ego's lane: bumper-to-bumper gap in
+    /// metres and its speed along the ego's direction in m/s (0 when parked).
+    pub fn lead_gap(&self) -> Option<(f32, f32)> {
+        self.lead_vehicle().map(|(g, v)| (g as f32, v as f32))
     }
 
     /// The clean expert's controls for the current state: (steer, throttle, brake).
@@ -648,6 +702,46 @@ mod tests {
         assert!(s.interventions >= 1, "{s:?}");
         assert!(w.ground_truth().lateral_offset_m.abs() < 1.0);
         assert!(s.autonomy_pct < 100.0);
+    }
+
+    #[test]
+    fn a_failure_counts_once_and_the_expert_hands_back_after_the_takeover() {
+        let cond = Condition::new(Road::City, TimeOfDay::Day, Weather::Sunny);
+        let hard_left = DriverInput::Analog {
+            steer: -1.0,
+            throttle: 0.3,
+            brake: 0.0,
+        };
+        // Takeover on: the driver keeps steering hard left, but after the first intervention
+        // the expert drives for 6 s, so 5 s of world time count one intervention.
+        let mut w = World::new(WorldConfig::new(5, cond)).expect("world");
+        let mut first = None;
+        for i in 0..150 {
+            w.step(&hard_left, 1.0 / 30.0);
+            if first.is_none() && w.stats().interventions == 1 {
+                first = Some(i);
+                assert!(w.in_takeover());
+            }
+        }
+        let first = first.expect("hard left leaves the lane");
+        let s = w.stats();
+        assert_eq!(s.interventions, 1, "{s:?}");
+        assert!(s.takeover_s > 0.0 && w.ground_truth().lateral_offset_m.abs() < 1.0);
+        // After the takeover the driver has the wheel again and fails again.
+        for _ in 0..(6 * 30 + 120 - (150 - first)) {
+            w.step(&hard_left, 1.0 / 30.0);
+        }
+        assert!(!w.in_takeover() || w.stats().interventions >= 2);
+        assert!(w.stats().interventions >= 2, "{:?}", w.stats());
+
+        // Takeover off: the same driver fails over and over in the same 5 s.
+        let mut cfg = WorldConfig::new(5, cond);
+        cfg.takeover_s = 0.0;
+        let mut w = World::new(cfg).expect("world");
+        for _ in 0..150 {
+            w.step(&hard_left, 1.0 / 30.0);
+        }
+        assert!(w.stats().interventions >= 3, "{:?}", w.stats());
     }
 
     #[test]

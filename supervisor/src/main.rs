@@ -202,7 +202,7 @@ fn split_args(s: &Option<String>) -> Vec<String> {
 /// The default run directory's name: the UTC time, with a suffix when a run started in the same
 /// second already took it (two runs must never share logs and pid files).
 fn fresh_run_name(bin_dir: &Path) -> String {
-    let stamp = utc_stamp();
+    let stamp = logging::utc_stamp();
     let runs = bin_dir.parent().unwrap_or(bin_dir).join("runs");
     (1..)
         .map(|n| {
@@ -214,30 +214,6 @@ fn fresh_run_name(bin_dir: &Path) -> String {
         })
         .find(|name| !runs.join(name).exists())
         .unwrap_or(stamp)
-}
-
-/// UTC `YYYYmmdd-HHMMSS` without a date crate (civil-from-days, Howard Hinnant).
-fn utc_stamp() -> String {
-    let secs = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(0);
-    let (days, rem) = ((secs / 86_400) as i64, secs % 86_400);
-    let z = days + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + if m <= 2 { 1 } else { 0 };
-    format!(
-        "{y:04}{m:02}{d:02}-{:02}{:02}{:02}",
-        rem / 3600,
-        (rem / 60) % 60,
-        rem % 60
-    )
 }
 
 /// Resolves a model path: as given when it exists, else relative to the workspace root (the
@@ -264,6 +240,17 @@ struct Plan {
     duration: Option<f64>,
     /// With `--output keyboard`: the key map to release after the actuator dies.
     keyboard: Option<os_keys::KeyMap>,
+}
+
+/// The pilot's cruise speed in the simulator (actuator --target-speed), by road: a camera-only
+/// pilot cannot see a corner's radius before it is in it, so it cruises at a speed its corners
+/// allow (the city's have 13-18 m radii); the training data was recorded at similar speeds.
+fn cruise_speed(scene: &str) -> f32 {
+    if scene.starts_with("city") {
+        6.0
+    } else {
+        14.0
+    }
 }
 
 fn plan(cli: &Cli) -> Result<Plan> {
@@ -387,7 +374,14 @@ fn plan(cli: &Cli) -> Result<Plan> {
     if let Some(d) = cli.deadline_ms {
         act.extend(["--deadline-ms".into(), d.to_string()]);
     }
-    act.extend(split_args(&cli.actuator_args));
+    let extra_act = split_args(&cli.actuator_args);
+    if cli.source == SourceArg::Sim && !extra_act.iter().any(|a| a == "--target-speed") {
+        act.extend([
+            "--target-speed".into(),
+            cruise_speed(&cli.scene).to_string(),
+        ]);
+    }
+    act.extend(extra_act);
 
     for name in &cli.only {
         if !NAMES.contains(&name.as_str()) {

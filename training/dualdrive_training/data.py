@@ -184,7 +184,8 @@ def load_dataset(root: str | os.PathLike, *, width: int = 160, height: int = 120
             arr[i, 0] = _read_png_gray(root / frames[i], width, height)
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
-            tmp = cache.with_suffix(".tmp.npy")
+            # A name of our own: parallel runs (train_all.sh) may build the same cache at once.
+            tmp = cache.with_suffix(f".{os.getpid()}.tmp.npy")
             np.save(tmp, arr)
             os.replace(tmp, cache)
     return SteeringDataset(

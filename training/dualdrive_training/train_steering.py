@@ -61,6 +61,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--oversample-turns", type=int, default=1,
+                   help="repeat each training frame whose |label| >= --turn-threshold this many "
+                        "times per epoch (sharp turns are rare but decide closed-loop autonomy)")
+    p.add_argument("--turn-threshold", type=float, default=0.25)
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from the weights of this checkpoint of the same model (e.g. a "
+                        "previous run's best.pt, to fine-tune on new data); optimizer, schedule "
+                        "and epochs start afresh")
     p.add_argument("--export-dir", type=Path, default=None,
                    help="after training, export <model>.onnx + fixtures into this directory "
                         "(e.g. models)")
@@ -94,6 +102,18 @@ def metrics_by_condition(pred: torch.Tensor, y: torch.Tensor, conds: np.ndarray)
     return res
 
 
+def oversample_turns(train_idx: np.ndarray, labels: torch.Tensor, repeat: int,
+                     threshold: float) -> np.ndarray:
+    """``train_idx`` with every index whose |label| >= ``threshold`` repeated ``repeat`` times."""
+    if repeat <= 1:
+        return train_idx
+    sharp = np.abs(labels.numpy()[train_idx]) >= threshold
+    extra = np.repeat(train_idx[sharp], repeat - 1)
+    log.info("oversampling %d sharp-turn frames (|label| >= %.2f) x%d: %d -> %d per epoch",
+             int(sharp.sum()), threshold, repeat, len(train_idx), len(train_idx) + len(extra))
+    return np.concatenate([train_idx, extra])
+
+
 def train(args: argparse.Namespace) -> dict:
     out: Path = args.out or Path("runs") / args.model
     start_run(args, out, log)
@@ -115,11 +135,16 @@ def train(args: argparse.Namespace) -> dict:
     if len(va) == 0:
         log.warning("no validation drives (too few drives): early stopping uses the training loss")
 
+    tr_epoch = oversample_turns(tr, ds.steering, args.oversample_turns, args.turn_threshold)
     model = build_steering_model(args.model).to(memory_format=torch.channels_last)
     log.info("%s: %d parameters", args.model, count_parameters(model))
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch, sched = Schedule.for_run(args, len(tr))
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
     start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
+    if args.init is not None and not args.resume:
+        ck = load_checkpoint(args.init, kind="steering", model_name=args.model)
+        model.load_state_dict(ck["model"])
+        log.info("--init: weights from %s (epoch %s)", args.init, ck.get("epoch"))
     if args.resume:
         ck, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
             out / "last.pt", model, opt, kind="steering", model_name=args.model)
@@ -137,7 +162,7 @@ def train(args: argparse.Namespace) -> dict:
             break
         model.train()
         t_ep = Timer()
-        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        perm = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)]
         it = batches(steps_per_epoch, f"{args.model} epoch {epoch}",
                      no_progress=args.no_progress)
         tot, n = 0.0, 0

@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 use anyhow::Result;
 use clap::Parser;
 use schemas::{
-    keys, ActuatorMode, ActuatorState, BrakeCommand, CameraIntrinsics, FrameHeader, PixelFormat,
-    SourceKind, SteerCommand,
+    keys, ActuatorMode, ActuatorState, BrakeCommand, CameraIntrinsics, DetectedBox, DetectionList,
+    FrameHeader, PixelFormat, SourceKind, SteerCommand,
 };
 
 #[derive(Debug, Parser)]
@@ -29,6 +29,7 @@ fn main() -> Result<()> {
     let steer = schemas::steering(&node)?.publisher()?;
     let brake = schemas::braking(&node)?.publisher()?;
     let state = schemas::actuator_state(&node)?.publisher()?;
+    let boxes = schemas::detections(&node)?.publisher()?;
     let (w, h) = (160usize, 120usize);
     let start = Instant::now();
     let mut seq = 0u64;
@@ -79,6 +80,37 @@ fn main() -> Result<()> {
         b.detections = 2;
         b.in_lane = braking as u32;
         brake.send(b)?;
+        // Two vehicles: one ahead in the lane (close while braking), one in the next lane.
+        let (grow, side) = (if braking { 0.12 } else { 0.05 }, (t * 0.3).sin() * 0.1);
+        let mut list = DetectionList {
+            count: 2,
+            frame_seq: seq,
+            frame_capture_ns: now,
+            publish_ns: schemas::monotonic_ns() + 12_000_000,
+            lane_polygon: [[0.1, 1.0], [0.45, 0.45], [0.55, 0.45], [0.9, 1.0]],
+            ..DetectionList::default()
+        };
+        list.boxes[0] = DetectedBox {
+            x0: 0.5 - grow,
+            y0: 0.55 - grow,
+            x1: 0.5 + grow,
+            y1: 0.6 + grow,
+            score: 0.91,
+            class: 1,
+            in_lane: 1,
+            distance_m: if braking { 8.0 } else { 35.0 },
+        };
+        list.boxes[1] = DetectedBox {
+            x0: 0.1 + side,
+            y0: 0.5,
+            x1: 0.25 + side,
+            y1: 0.62,
+            score: 0.72,
+            class: 2,
+            in_lane: 0,
+            distance_m: 20.0,
+        };
+        boxes.send(list)?;
         let mut a = ActuatorState::new();
         a.mode = if braking {
             ActuatorMode::Degraded

@@ -1,8 +1,8 @@
 //! Live viewer: shows what dualdrive sees and decides.
 //!
 //! Subscribes (iceoryx2, WaitSet wake-ups, no polling) to frames, steering, braking and the
-//! actuator state, and draws the camera image scaled up with the steering needle and bar, the
-//! ego-lane trapezoid, the brake decision with distance and time to collision, the actuator mode
+//! actuator state, and brake-proc's detections, and draws the camera image scaled up with the
+//! detected boxes (in-lane ones highlighted), the steering needle and bar, the ego-lane region, the brake decision with distance and time to collision, the actuator mode
 //! and held keys, and each stream's rate and latency.
 
 use std::fs::File;
@@ -31,7 +31,9 @@ so starting or stopping it never disturbs the drive. Streams that are missing ar
 Examples:\n  viewer                                   # window, image shown 4x\n  \
 viewer --record drive.gif --record-seconds 10\n  \
 viewer --headless --snapshot overlay.png  # no window: render once and exit\n\n\
-Detected boxes are not drawn: the braking topic carries only counts (a detections topic would be needed)."
+Detected boxes come from brake-proc's detections topic (one list per processed frame): in-lane vehicles \
+in magenta, others in blue, with score and distance; the ego lane drawn is the polygon brake-proc used \
+(--lane only until its first list arrives)."
 )]
 struct Args {
     /// How many screen pixels per camera pixel (1-8).
@@ -67,7 +69,8 @@ struct Args {
     gif_fps: f64,
 
     /// Ego-lane trapezoid, normalised: TOP_Y,TOP_LEFT_X,TOP_RIGHT_X,BOTTOM_Y,BOTTOM_LEFT_X,BOTTOM_RIGHT_X
-    /// (brake-proc's LaneRegion fields and defaults; pass what brake-proc got).
+    /// (brake-proc's LaneRegion fields and defaults). Used until brake-proc's first detection
+    /// list arrives; from then on the lane polygon in the list (what brake-proc used) is drawn.
     #[arg(long, default_value = "0.45,0.45,0.55,1.0,0.1,0.9", value_parser = parse_lane)]
     lane: Lane,
 
@@ -94,6 +97,7 @@ struct Inputs {
     steer: schemas::Inbox<schemas::SteerCommand>,
     brake: schemas::Inbox<schemas::BrakeCommand>,
     actuator: schemas::Inbox<schemas::ActuatorState>,
+    detections: schemas::Inbox<schemas::DetectionList>,
 }
 
 #[derive(Default)]
@@ -167,6 +171,14 @@ fn drain(inputs: &Inputs, view: &mut View, streams: &mut Streams) -> Result<bool
         view.brake = Some(b);
         changed = true;
     }
+    // Only the newest list matters (the boxes of brake-proc's latest frame).
+    if let Some(d) = copy_all(&inputs.detections)
+        .context("receiving detections")?
+        .pop()
+    {
+        view.detections = Some(d);
+        changed = true;
+    }
     for a in copy_all(&inputs.actuator).context("receiving actuator state")? {
         let age = now.saturating_sub(a.time_ns);
         streams.actuator.on_message(now, Some(age), 1);
@@ -186,6 +198,11 @@ impl Versioned for schemas::SteerCommand {
     }
 }
 impl Versioned for schemas::BrakeCommand {
+    fn version(&self) -> u32 {
+        self.version
+    }
+}
+impl Versioned for schemas::DetectionList {
     fn version(&self) -> u32 {
         self.version
     }
@@ -337,6 +354,7 @@ fn run(args: Args) -> Result<()> {
         steer: schemas::steering(&node)?.subscriber()?,
         brake: schemas::braking(&node)?.subscriber()?,
         actuator: schemas::actuator_state(&node)?.subscriber()?,
+        detections: schemas::detections(&node)?.subscriber()?,
     };
     let waitset = WaitSetBuilder::new()
         .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -347,11 +365,12 @@ fn run(args: Args) -> Result<()> {
         waitset.attach_notification(inputs.steer.listener()),
         waitset.attach_notification(inputs.brake.listener()),
         waitset.attach_notification(inputs.actuator.listener()),
+        waitset.attach_notification(inputs.detections.listener()),
     ]
     .into_iter()
     .collect::<Result<Vec<_>, _>>()
     .map_err(|e| anyhow!("attaching to the WaitSet: {e:?}"))?;
-    info!("viewer subscribed to frames, steering, braking and actuator state");
+    info!("viewer subscribed to frames, steering, braking, detections and actuator state");
 
     let lane = (!args.no_lane).then_some(args.lane);
     let scale = args.scale as usize;

@@ -1,10 +1,12 @@
-//! Draws the overlay: the camera image scaled up, the ego-lane trapezoid, the steering needle and
-//! bar, the brake decision, the actuator mode and held keys, and per-stream rates/latencies.
+//! Draws the overlay: the camera image scaled up, brake-proc's detected boxes (in-lane ones
+//! highlighted) and ego-lane region, the steering needle and bar, the brake decision, the
+//! actuator mode and held keys, and per-stream rates/latencies.
 //!
 //! Pure code (no window, no IPC) so tests and `--headless --snapshot` share it with the window.
 
 use schemas::{
-    keys, ActuatorMode, ActuatorState, BrakeCommand, BrakeMode, CommandStatus, SteerCommand,
+    keys, ActuatorMode, ActuatorState, BrakeCommand, BrakeMode, CommandStatus, DetectedBox,
+    DetectionList, SteerCommand,
 };
 
 use crate::font;
@@ -14,6 +16,12 @@ pub const PANEL: u32 = 0x202020;
 pub const TEXT: u32 = 0xE0E0E0;
 pub const DIM: u32 = 0x808080;
 pub const LANE: u32 = 0x00FF00;
+/// A detected vehicle outside the ego lane.
+pub const BOX: u32 = 0x30A0FF;
+/// A detected vehicle in the ego lane (the ones the brake decision looks at).
+pub const BOX_IN_LANE: u32 = 0xFF30FF;
+/// Line width of the boxes.
+pub const BOX_THICKNESS: usize = 2;
 pub const NEEDLE: u32 = 0xFFD000;
 pub const BAR_FILL: u32 = 0x00C8FF;
 pub const BAR_BACK: u32 = 0x404040;
@@ -130,6 +138,8 @@ pub struct View {
     pub steer: Option<SteerCommand>,
     pub brake: Option<BrakeCommand>,
     pub actuator: Option<ActuatorState>,
+    /// brake-proc's boxes of its latest frame and the lane polygon it used.
+    pub detections: Option<DetectionList>,
     /// Stream statistics lines, pre-formatted with their colour.
     pub stats: Vec<(String, u32)>,
 }
@@ -177,6 +187,28 @@ impl Layout {
     /// Text line `i`'s top y.
     pub fn line_y(&self, i: usize) -> usize {
         self.text_y + i * font::line_height(TEXT_SCALE)
+    }
+
+    /// Canvas position of a normalised image point (x 0..1 left→right, y 0..1 top→bottom).
+    pub fn norm_to_image(&self, x: f32, y: f32) -> (f32, f32) {
+        (
+            x.clamp(0.0, 1.0) * (self.image_w as f32 - 1.0),
+            y.clamp(0.0, 1.0) * (self.image_h as f32 - 1.0),
+        )
+    }
+
+    /// The outline rectangle `(x, y, w, h)` a detected box is drawn with.
+    pub fn box_rect(&self, b: &DetectedBox) -> (usize, usize, usize, usize) {
+        let (x0, y0) = self.norm_to_image(b.x0.min(b.x1), b.y0.min(b.y1));
+        let (x1, y1) = self.norm_to_image(b.x0.max(b.x1), b.y0.max(b.y1));
+        let (x0, y0) = (x0.round() as usize, y0.round() as usize);
+        let (x1, y1) = (x1.round() as usize, y1.round() as usize);
+        (
+            x0,
+            y0,
+            (x1 - x0 + 1).max(BOX_THICKNESS),
+            (y1 - y0 + 1).max(BOX_THICKNESS),
+        )
     }
 
     /// Centre pixel of the scaled-up source pixel (x, y).
@@ -254,12 +286,17 @@ impl Canvas {
     }
 
     pub fn text(&mut self, text: &str, x: usize, y: usize, colour: u32) {
-        let max_chars = self.width.saturating_sub(x) / font::cell_width(TEXT_SCALE);
+        self.text_scaled(text, x, y, TEXT_SCALE, colour);
+    }
+
+    /// Text at font scale `scale` (1 = the smallest).
+    pub fn text_scaled(&mut self, text: &str, x: usize, y: usize, scale: usize, colour: u32) {
+        let max_chars = self.width.saturating_sub(x) / font::cell_width(scale);
         let clipped: String = text.chars().take(max_chars).collect();
         let width = self.width;
         let height = self.height;
         let pixels = &mut self.pixels;
-        font::render(&clipped, x, y, TEXT_SCALE, |px, py| {
+        font::render(&clipped, x, y, scale, |px, py| {
             if px < width && py < height {
                 pixels[py * width + px] = colour;
             }
@@ -318,16 +355,39 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
     }
     let (iw, ih) = (layout.image_w as f32, layout.image_h as f32);
 
-    // Ego lane.
+    // Ego lane: the polygon brake-proc used when its detections arrive, else the configured one.
     if let Some(l) = lane {
-        let p = |x: f32, y: f32| (x * (iw - 1.0), y * (ih - 1.0));
-        let (tl, tr) = (p(l.top_left_x, l.top_y), p(l.top_right_x, l.top_y));
-        let (bl, br) = (
-            p(l.bottom_left_x, l.bottom_y),
-            p(l.bottom_right_x, l.bottom_y),
-        );
-        for (a, b) in [(tl, tr), (tr, br), (br, bl), (bl, tl)] {
-            c.line(a, b, 2, LANE);
+        let corners = match &view.detections {
+            Some(d) if polygon_is_set(&d.lane_polygon) => d.lane_polygon,
+            _ => [
+                [l.bottom_left_x, l.bottom_y],
+                [l.top_left_x, l.top_y],
+                [l.top_right_x, l.top_y],
+                [l.bottom_right_x, l.bottom_y],
+            ],
+        };
+        let p: Vec<(f32, f32)> = corners
+            .iter()
+            .map(|[x, y]| layout.norm_to_image(*x, *y))
+            .collect();
+        for i in 0..p.len() {
+            c.line(p[i], p[(i + 1) % p.len()], 2, LANE);
+        }
+    }
+
+    // Detected vehicles: outlines, in-lane ones highlighted, with score and distance.
+    if let Some(d) = &view.detections {
+        for b in d.boxes() {
+            let colour = if b.in_lane != 0 { BOX_IN_LANE } else { BOX };
+            let (x, y, w, h) = layout.box_rect(b);
+            c.rect_outline(x, y, w, h, BOX_THICKNESS, colour);
+            let label = if b.distance_m.is_finite() {
+                format!("{:.2} {:.0}M", b.score, b.distance_m)
+            } else {
+                format!("{:.2}", b.score)
+            };
+            let ly = y.checked_sub(font::line_height(1)).unwrap_or(y + h + 1);
+            c.text_scaled(&label, x, ly, 1, colour);
         }
     }
 
@@ -469,6 +529,11 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
     c
 }
 
+/// Whether a lane polygon carries a region (an all-zero one is "none").
+fn polygon_is_set(p: &[[f32; 2]; 4]) -> bool {
+    p.iter().flatten().any(|v| *v != 0.0) && p.iter().flatten().all(|v| v.is_finite())
+}
+
 /// One fixed 256-colour palette for GIFs: a 6x6x6 colour cube and 40 greys (no per-frame
 /// quantisation, so recording keeps up with the stream).
 pub fn gif_palette() -> Vec<u8> {
@@ -533,6 +598,7 @@ mod tests {
             steer: Some(steer),
             brake: Some(brake),
             actuator: Some(act),
+            detections: None,
             stats: vec![("FRAMES 30.0HZ".into(), TEXT)],
         };
         let c = render(&view, 4, Some(&Lane::default()));
@@ -553,6 +619,56 @@ mod tests {
         let ky = l.line_y(3) - 4 + 1;
         assert_eq!(c.get(l.keys_x + 1, ky), Some(KEY_HELD)); // W
         assert_eq!(c.get(l.keys_x + (l.key_size + 4) + 1, ky), Some(KEY_IDLE)); // A
+    }
+
+    #[test]
+    fn boxes_and_the_lists_lane_are_drawn() {
+        let mut list = DetectionList {
+            count: 2,
+            ..DetectionList::default()
+        };
+        list.boxes[0] = DetectedBox {
+            x0: 0.4,
+            y0: 0.5,
+            x1: 0.6,
+            y1: 0.7,
+            score: 0.9,
+            class: 1,
+            in_lane: 1,
+            distance_m: 12.0,
+        };
+        list.boxes[1] = DetectedBox {
+            x0: 0.05,
+            y0: 0.5,
+            x1: 0.2,
+            y1: 0.6,
+            score: 0.7,
+            class: 2,
+            in_lane: 0,
+            distance_m: f32::NAN,
+        };
+        // A lane polygon other than the configured one: the list's wins.
+        list.lane_polygon = [[0.2, 1.0], [0.48, 0.4], [0.52, 0.4], [0.8, 1.0]];
+        let view = View {
+            frame: Some(frame(160, 120, 100)),
+            detections: Some(list),
+            ..View::default()
+        };
+        let c = render(&view, 4, Some(&Lane::default()));
+        let l = Layout::new(160, 120, 4);
+        let (x, y, w, h) = l.box_rect(&list.boxes[0]);
+        assert_eq!(c.get(x, y + h / 2), Some(BOX_IN_LANE));
+        assert_eq!(c.get(x + w - 1, y + h / 2), Some(BOX_IN_LANE));
+        assert_eq!(
+            c.get(x + w / 2, y + h / 2),
+            Some(0x646464),
+            "inside stays image"
+        );
+        let (x, y, _, h) = l.box_rect(&list.boxes[1]);
+        assert_eq!(c.get(x + 1, y + h / 2), Some(BOX));
+        // The list's lane top edge at y 0.4, not the configured 0.45.
+        let (tx, ty) = l.norm_to_image(0.5, 0.4);
+        assert_eq!(c.get(tx as usize, ty as usize), Some(LANE));
     }
 
     #[test]

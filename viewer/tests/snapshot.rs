@@ -1,17 +1,54 @@
 //! `viewer --headless --snapshot` renders a frame published by the test with the overlay:
-//! camera pixels, brake border, ego lane, steering bar and held keys where the layout says.
+//! camera pixels, brake border, ego lane, steering bar, held keys and brake-proc's detected
+//! boxes (a published `DetectionList`) where the layout says.
 
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use schemas::{
-    keys, ActuatorState, BrakeCommand, CameraIntrinsics, FrameHeader, PixelFormat, SourceKind,
-    SteerCommand,
+    keys, ActuatorState, BrakeCommand, CameraIntrinsics, DetectedBox, DetectionList, FrameHeader,
+    PixelFormat, SourceKind, SteerCommand,
 };
 use viewer::render::{self, Lane, Layout};
 
 const W: usize = 160;
 const H: usize = 120;
+
+/// The boxes the test publishes: a car in the ego lane and a truck outside it.
+fn published_detections() -> DetectionList {
+    let mut list = DetectionList {
+        count: 2,
+        ..DetectionList::default()
+    };
+    list.boxes[0] = DetectedBox {
+        x0: 0.4,
+        y0: 0.5,
+        x1: 0.6,
+        y1: 0.75,
+        score: 0.93,
+        class: 1,
+        in_lane: 1,
+        distance_m: 11.0,
+    };
+    list.boxes[1] = DetectedBox {
+        x0: 0.7,
+        y0: 0.2,
+        x1: 0.9,
+        y1: 0.35,
+        score: 0.66,
+        class: 2,
+        in_lane: 0,
+        distance_m: f32::NAN,
+    };
+    let l = Lane::default();
+    list.lane_polygon = [
+        [l.bottom_left_x, l.bottom_y],
+        [l.top_left_x, l.top_y],
+        [l.top_right_x, l.top_y],
+        [l.bottom_right_x, l.bottom_y],
+    ];
+    list
+}
 
 fn pixel(img: &image::RgbImage, (x, y): (usize, usize)) -> u32 {
     let p = img.get_pixel(x as u32, y as u32).0;
@@ -56,6 +93,10 @@ fn run_viewer_with_stack(
         .expect("state")
         .publisher()
         .expect("state publisher");
+    let boxes = schemas::detections(&node)
+        .expect("detections")
+        .publisher()
+        .expect("detections publisher");
 
     let mut command = Command::new(env!("CARGO_BIN_EXE_viewer"));
     command
@@ -110,6 +151,11 @@ fn run_viewer_with_stack(
         a.keys_held = keys::W | keys::D;
         a.time_ns = now;
         state.send(a).expect("state");
+        let mut d = published_detections();
+        d.frame_seq = seq;
+        d.frame_capture_ns = now;
+        d.publish_ns = now + 8_000_000;
+        boxes.send(d).expect("detections");
         let header = FrameHeader {
             source_kind: SourceKind::Synthetic,
             source_id: 0,
@@ -189,6 +235,19 @@ fn headless_snapshot_shows_frame_and_overlay() {
     assert_eq!(cap(0), render::KEY_HELD);
     assert_eq!(cap(1), render::KEY_IDLE);
     assert_eq!(cap(3), render::KEY_HELD);
+    // Detected boxes: the in-lane car highlighted, the truck outside the lane in the other
+    // colour, both outlines where the layout puts them, the image inside untouched.
+    let list = published_detections();
+    let (x, y, w, h) = l.box_rect(&list.boxes[0]);
+    assert_eq!(pixel(&img, (x, y + h / 2)), render::BOX_IN_LANE);
+    assert_eq!(pixel(&img, (x + w - 1, y + h / 2)), render::BOX_IN_LANE);
+    assert_eq!(pixel(&img, (x + w / 2, y)), render::BOX_IN_LANE);
+    assert_eq!(pixel(&img, (x + w / 2 - 6, y + h - 1)), render::BOX_IN_LANE);
+    assert_eq!(pixel(&img, (x + w / 3, y + h / 2)), 0x646464);
+    let (x, y, w, h) = l.box_rect(&list.boxes[1]);
+    assert_eq!(pixel(&img, (x, y + h / 2)), render::BOX);
+    assert_eq!(pixel(&img, (x + w - 1, y + h / 2)), render::BOX);
+    assert_eq!(pixel(&img, (x + w / 2, y + h / 2)), 0x646464);
     if let Ok(keep) = std::env::var("VIEWER_SNAPSHOT_KEEP") {
         let _ = std::fs::copy(&png, keep);
     }

@@ -2,8 +2,12 @@
 //!
 //! In one run it measures
 //! 1. per-hop latency (publisher "send" → subscriber has the frame), p50/p99, for 160x120 gray and
-//!    640x480 RGB frames, over iceoryx2 (zero-copy, WaitSet/listener wake-up) and over a
-//!    Unix-domain socket carrying a copy of the same bytes; two processes each;
+//!    640x480 RGB frames, over iceoryx2 (the real frame topic and `schemas::Inbox`, zero-copy) and
+//!    over a Unix-domain socket carrying a copy of the same bytes; two processes each; for each
+//!    receiver strategy: woken (sleep until notified), spin-then-block (`Inbox::wait_expected`,
+//!    the default of dualdrive's processes; budget `--spin-us`), and with `--with-polling` a
+//!    receiver that never sleeps; with `--with-pinning` also with sender and receiver pinned to
+//!    CPUs 0 and 1; the receiver's CPU % and how many frames it caught while spinning;
 //! 2. end-to-end latency frame capture → the actuator's key decision, p50/p99, at 30 fps with
 //!    both models running (frame-server synthetic → steer-proc + brake-proc → actuator --output
 //!    sim), measured from outside by subscribing to the frames and the key state;
@@ -19,8 +23,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::{Parser, ValueEnum};
-use iceoryx2::prelude::*;
-use schemas::{ActuatorMode, Frame, PixelFormat};
+use schemas::{ActuatorMode, PixelFormat};
 use serde_json::json;
 use system_tests::{bin, Scratch};
 
@@ -32,6 +35,12 @@ enum Role {
 
 /// Measures dualdrive's IPC: iceoryx2 vs a Unix-socket copy per hop, frame → key latency with
 /// both models, CPU and memory per process. Prints a table and writes it as Markdown.
+///
+/// Each hop is measured with the receiver sleeping until woken and with spin-then-block (sleep
+/// until just before the expected frame, poll across its arrival for --spin-us, then sleep):
+/// the latter is what steer-proc, brake-proc and the actuator do by default
+/// (DUALDRIVE_SPIN_US). --with-polling and --with-pinning add rows; --json writes the numbers
+/// for `bench`.
 #[derive(Debug, Parser)]
 #[command(version, about, long_about)]
 struct Cli {
@@ -66,16 +75,97 @@ struct Cli {
     bpp: usize,
     #[arg(long, hide = true)]
     socket: Option<PathBuf>,
-    /// Internal: the subscriber child polls instead of sleeping until woken.
+    /// Internal: how the subscriber child waits.
+    #[arg(long, value_enum, hide = true, default_value_t = Recv::Woken)]
+    recv: Recv,
+    /// Internal: the CPU the child pins itself to.
     #[arg(long, hide = true)]
-    spin: bool,
+    cpu: Option<usize>,
+    /// Spin budget of the spin-then-block receivers, µs (the receiver sleeps until half of it
+    /// before the expected frame, polls across the arrival for at most this long, then sleeps).
+    /// dualdrive's processes read the same setting from DUALDRIVE_SPIN_US.
+    #[arg(long, default_value_t = schemas::DEFAULT_SPIN.as_micros() as u64)]
+    spin_us: u64,
     /// Also measure with polling receivers (transport cost without the wake-up). They keep a
     /// core busy, so on a loaded 2-core machine the scheduler, not the transport, decides them.
     #[arg(long)]
     with_polling: bool,
+    /// Also measure every hop with the publisher pinned to CPU 0 and the receiver to CPU 1
+    /// (sched_setaffinity), next to the unpinned rows.
+    #[arg(long)]
+    with_pinning: bool,
+    /// Also write the results as JSON (for the Table III bench).
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
-const BENCH_SERVICE: &str = "dualdrive/bench/frames";
+/// How a hop's receiver waits for the next frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+enum Recv {
+    /// Sleeps until woken (iceoryx2 listener, blocking socket read), as before spin-then-block.
+    Woken,
+    /// Spin-then-block around the expected arrival (what dualdrive's processes do by default).
+    SpinBlock,
+    /// Polls without ever sleeping (a core busy; only with --with-polling).
+    Polling,
+}
+
+impl Recv {
+    fn label(self) -> &'static str {
+        match self {
+            Recv::Woken => "woken",
+            Recv::SpinBlock => "spin-then-block",
+            Recv::Polling => "polling",
+        }
+    }
+    fn arg(self) -> &'static str {
+        match self {
+            Recv::Woken => "woken",
+            Recv::SpinBlock => "spin-block",
+            Recv::Polling => "polling",
+        }
+    }
+}
+
+/// Pins the calling thread to `cpu` (best effort; false when refused).
+fn pin_to(cpu: usize) -> bool {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET writes inside it, and
+    // sched_setaffinity only reads it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        libc::CPU_SET(cpu, &mut set);
+        libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0
+    }
+}
+
+/// Pins the publisher (this process) for one hop row and undoes it on drop.
+struct PinGuard(bool);
+
+impl PinGuard {
+    fn new(pin: bool) -> Self {
+        if pin {
+            pin_to(0);
+        }
+        Self(pin)
+    }
+}
+
+impl Drop for PinGuard {
+    fn drop(&mut self) {
+        if self.0 {
+            // SAFETY: as in pin_to; every CPU the machine has.
+            unsafe {
+                let mut set: libc::cpu_set_t = std::mem::zeroed();
+                let n = std::thread::available_parallelism().map_or(1, |n| n.get());
+                for cpu in 0..n {
+                    libc::CPU_SET(cpu, &mut set);
+                }
+                libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set);
+            }
+        }
+    }
+}
+
 /// Frames sent before the measured ones (connection set-up, page faults, caches).
 const WARMUP: usize = 30;
 
@@ -92,6 +182,10 @@ struct Stats {
     p50_us: f64,
     p99_us: f64,
     max_us: f64,
+    /// The receiver's CPU use over the measurement, % of one core (hops only).
+    cpu_pct: f64,
+    /// Spin-then-block receivers: % of frames that arrived while spinning.
+    caught_pct: f64,
 }
 
 fn stats(mut ns: Vec<u64>) -> Stats {
@@ -101,110 +195,214 @@ fn stats(mut ns: Vec<u64>) -> Stats {
         p50_us: percentile(&ns, 0.5) as f64 / 1e3,
         p99_us: percentile(&ns, 0.99) as f64 / 1e3,
         max_us: ns.last().copied().unwrap_or(0) as f64 / 1e3,
+        cpu_pct: f64::NAN,
+        caught_pct: f64::NAN,
     }
 }
 
-fn e(x: impl std::fmt::Debug) -> anyhow::Error {
-    anyhow!("iceoryx2: {x:?}")
+/// The child's CPU ticks since it started measuring, and the wall time, as % of one core.
+struct CpuMeter {
+    ticks: u64,
+    at: Instant,
 }
 
-struct IoxPorts {
-    _node: schemas::IpcNode,
-    pubsub:
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<schemas::Ipc, Frame, ()>,
-    event: iceoryx2::service::port_factory::event::PortFactory<schemas::Ipc>,
+impl CpuMeter {
+    fn start() -> Self {
+        Self {
+            ticks: self_usage().map_or(0, |(t, _)| t),
+            at: Instant::now(),
+        }
+    }
+    fn pct(&self) -> f64 {
+        let ticks = self_usage()
+            .map_or(0, |(t, _)| t)
+            .saturating_sub(self.ticks);
+        // SAFETY: sysconf only reads a system constant.
+        let tck = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
+        ticks as f64 / tck / self.at.elapsed().as_secs_f64().max(1e-9) * 100.0
+    }
 }
 
-fn iox_open(name: &str) -> Result<IoxPorts> {
-    let node = schemas::create_node(name)?;
-    let service: ServiceName = BENCH_SERVICE.try_into().map_err(e)?;
-    let pubsub = node
-        .service_builder(&service)
-        .publish_subscribe::<Frame>()
-        .enable_safe_overflow(true)
-        .history_size(0)
-        .subscriber_max_buffer_size(2)
-        .subscriber_max_borrowed_samples(2)
-        .open_or_create()
-        .map_err(e)?;
-    let event = node
-        .service_builder(&service)
-        .event()
-        .open_or_create()
-        .map_err(e)?;
-    Ok(IoxPorts {
-        _node: node,
-        pubsub,
-        event,
-    })
+/// The hop's send time, stamped into the first 8 pixel bytes as the last write before send.
+fn stamp(pixels: &mut [u8]) {
+    pixels[..8].copy_from_slice(&schemas::monotonic_ns().to_le_bytes());
 }
 
-/// Child: receives `samples` frames, prints the latencies (ns) as one JSON line.
+fn stamped(pixels: &[u8]) -> u64 {
+    let mut b = [0u8; 8];
+    b.copy_from_slice(&pixels[..8]);
+    u64::from_le_bytes(b)
+}
+
+/// Child: receives `samples` frames on the real frame topic (schemas::frames, the same Inbox the
+/// model processes use), prints the latencies (ns) and its CPU % as one JSON line.
 fn iox_sub(cli: &Cli) -> Result<()> {
-    let ports = iox_open("bench-sub")?;
-    let sub = ports.pubsub.subscriber_builder().create().map_err(e)?;
-    let listener = ports.event.listener_builder().create().map_err(e)?;
+    if let Some(cpu) = cli.cpu {
+        pin_to(cpu);
+    }
+    let node = schemas::create_node("bench-sub")?;
+    let inbox = schemas::frames(&node)?.subscriber()?;
+    let spin = Duration::from_micros(cli.spin_us).min(schemas::MAX_SPIN);
+    if cli.recv == Recv::SpinBlock {
+        schemas::set_timer_slack(Duration::from_micros(5));
+    }
+    let waitset = iceoryx2::prelude::WaitSetBuilder::new()
+        .signal_handling_mode(iceoryx2::prelude::SignalHandlingMode::Disabled)
+        .create::<schemas::Ipc>()
+        .map_err(|e| anyhow!("iceoryx2 WaitSet: {e:?}"))?;
+    let _guard = waitset
+        .attach_notification(inbox.listener())
+        .map_err(|e| anyhow!("iceoryx2 WaitSet: {e:?}"))?;
     println!("ready");
     std::io::stdout().flush()?;
     let mut lat = Vec::with_capacity(cli.samples + WARMUP);
     let mut sink = 0u64;
+    let mut predictor = schemas::ArrivalPredictor::new();
+    let mut meter = CpuMeter::start();
     let end = Instant::now() + Duration::from_secs(120);
+    let timeout = Duration::from_millis(100);
+    let mut last_frame = Instant::now();
     while lat.len() < cli.samples + WARMUP && Instant::now() < end {
-        if cli.spin {
-            let _ = listener.try_wait(|_| {});
-        } else {
-            listener
-                .timed_wait(|_| {}, Duration::from_millis(100))
-                .map_err(e)?;
+        if !lat.is_empty() && last_frame.elapsed() > Duration::from_secs(2) {
+            // The publisher is done; frames lost to a full buffer are not coming.
+            break;
         }
-        while let Some(sample) = sub.receive().map_err(e)? {
+        match cli.recv {
+            Recv::Woken => {
+                inbox.wait_spin_then_block(Duration::ZERO, timeout)?;
+            }
+            Recv::SpinBlock => {
+                inbox.wait_expected(&waitset, &mut predictor, spin, timeout)?;
+            }
+            Recv::Polling => {
+                while !inbox.has_pending()? && Instant::now() < end {
+                    std::hint::spin_loop();
+                }
+            }
+        }
+        inbox.clear_wakeups();
+        while let Some(sample) = inbox.receive()? {
             let now = schemas::monotonic_ns();
-            lat.push(now.saturating_sub(sample.capture_ns));
-            let len = sample.width as usize * sample.height as usize * cli.bpp;
-            sink = sink.wrapping_add(sample.pixels[0] as u64 + sample.pixels[len - 1] as u64);
+            last_frame = Instant::now();
+            let (_, pixels) = sample.image().map_err(|e| anyhow!("{e}"))?;
+            lat.push(now.saturating_sub(stamped(pixels)));
+            sink = sink.wrapping_add(pixels[8] as u64 + pixels[pixels.len() - 1] as u64);
+            if lat.len() == WARMUP {
+                meter = CpuMeter::start();
+            }
         }
     }
+    let cpu = meter.pct();
+    let (caught, woken) = predictor.counts();
     let measured = lat.split_off(WARMUP.min(lat.len()));
-    println!("{}", json!({"lat_ns": measured, "sink": sink}));
+    println!(
+        "{}",
+        json!({"lat_ns": measured, "sink": sink, "cpu_pct": cpu, "caught": caught, "woken": woken})
+    );
     Ok(())
+}
+
+/// Sleeps until `fd` is readable or `timeout` passes (ppoll: µs resolution).
+fn wait_readable(fd: i32, timeout: Duration) -> bool {
+    let mut pfd = libc::pollfd {
+        fd,
+        events: libc::POLLIN,
+        revents: 0,
+    };
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs() as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: one valid pollfd and a timespec that outlive the call; no signal mask.
+    unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) > 0 }
 }
 
 /// Child: reads `samples` messages (16-byte header + pixels) from the socket.
 fn uds_sub(cli: &Cli) -> Result<()> {
+    if let Some(cpu) = cli.cpu {
+        pin_to(cpu);
+    }
     let path = cli
         .socket
         .as_ref()
         .ok_or_else(|| anyhow!("--socket missing"))?;
     let mut stream =
         UnixStream::connect(path).with_context(|| format!("connect {}", path.display()))?;
+    let spin = Duration::from_micros(cli.spin_us).min(schemas::MAX_SPIN);
+    if cli.recv == Recv::SpinBlock {
+        schemas::set_timer_slack(Duration::from_micros(5));
+    }
     println!("ready");
     std::io::stdout().flush()?;
     let len = cli.width as usize * cli.height as usize * cli.bpp;
     let mut buf = vec![0u8; 16 + len];
     let mut lat = Vec::with_capacity(cli.samples + WARMUP);
     let mut sink = 0u64;
-    stream.set_nonblocking(cli.spin)?;
+    let mut predictor = schemas::ArrivalPredictor::new();
+    let mut meter = CpuMeter::start();
+    use std::os::fd::AsRawFd;
+    let fd = stream.as_raw_fd();
+    stream.set_nonblocking(true)?;
     while lat.len() < cli.samples + WARMUP {
-        if cli.spin {
-            let mut got = 0;
-            while got < buf.len() {
-                match stream.read(&mut buf[got..]) {
-                    Ok(0) => bail!("socket closed"),
-                    Ok(n) => got += n,
-                    Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::hint::spin_loop(),
-                    Err(e) => return Err(e.into()),
+        // Spin-then-block as Inbox::wait_expected does it: sleep (woken early by data) until
+        // the window, poll across it, then sleep until data comes.
+        let mut caught = false;
+        let window = match cli.recv {
+            Recv::Woken => None,
+            Recv::Polling => Some(Instant::now() + Duration::from_secs(3600)),
+            Recv::SpinBlock => predictor.spin_start(spin).map(|start| {
+                let now = Instant::now();
+                if start > now {
+                    wait_readable(fd, start - now);
                 }
+                start + spin
+            }),
+        };
+        let mut got = 0;
+        while got < buf.len() {
+            match stream.read(&mut buf[got..]) {
+                Ok(0) => bail!("socket closed"),
+                Ok(n) => {
+                    if got == 0 && window.is_some_and(|until| Instant::now() < until) {
+                        caught = true;
+                    }
+                    got += n;
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
+                    if got == 0 && window.is_none_or(|until| Instant::now() >= until) {
+                        // Nothing started and no window (left): sleep until readable.
+                        wait_readable(fd, Duration::from_secs(10));
+                    } else if window.is_some() {
+                        std::hint::spin_loop();
+                    } else {
+                        // Woken mode, mid-message: sleep until the rest is readable.
+                        wait_readable(fd, Duration::from_secs(10));
+                    }
+                }
+                Err(e) => return Err(e.into()),
             }
-        } else {
-            stream.read_exact(&mut buf)?;
         }
         let now = schemas::monotonic_ns();
+        if cli.recv == Recv::SpinBlock {
+            if caught {
+                predictor.observe(Instant::now());
+            } else {
+                predictor.observe_woken(Instant::now(), spin);
+            }
+        }
         let sent = u64::from_le_bytes(buf[8..16].try_into()?);
         lat.push(now.saturating_sub(sent));
         sink = sink.wrapping_add(buf[16] as u64 + buf[16 + len - 1] as u64);
+        if lat.len() == WARMUP {
+            meter = CpuMeter::start();
+        }
     }
+    let cpu = meter.pct();
     let measured = lat.split_off(WARMUP);
-    println!("{}", json!({"lat_ns": measured, "sink": sink}));
+    println!(
+        "{}",
+        json!({"lat_ns": measured, "sink": sink, "cpu_pct": cpu, "caught": predictor.counts().0, "woken": predictor.counts().1})
+    );
     Ok(())
 }
 
@@ -234,99 +432,98 @@ fn spawn_child(
     Ok((child, out))
 }
 
-fn child_result(
-    mut child: Child,
-    mut out: BufReader<std::process::ChildStdout>,
-) -> Result<Vec<u64>> {
+fn child_result(mut child: Child, mut out: BufReader<std::process::ChildStdout>) -> Result<Stats> {
     let mut line = String::new();
     out.read_line(&mut line)?;
     child.wait()?;
     let v: serde_json::Value = serde_json::from_str(&line).context("child result")?;
-    Ok(v["lat_ns"]
+    let lat = v["lat_ns"]
         .as_array()
         .ok_or_else(|| anyhow!("no latencies"))?
         .iter()
         .filter_map(|x| x.as_u64())
-        .collect())
+        .collect();
+    let mut st = stats(lat);
+    st.cpu_pct = v["cpu_pct"].as_f64().unwrap_or(f64::NAN);
+    if let (Some(c), Some(w)) = (v["caught"].as_u64(), v["woken"].as_u64()) {
+        if c + w > 0 {
+            st.caught_pct = c as f64 * 100.0 / (c + w) as f64;
+        }
+    }
+    Ok(st)
 }
 
-fn child_args(cli: &Cli, role: &str, w: u32, h: u32, bpp: usize, spin: bool) -> Vec<String> {
+/// One hop configuration.
+#[derive(Debug, Clone, Copy)]
+struct Hop {
+    w: u32,
+    h: u32,
+    format: PixelFormat,
+    recv: Recv,
+    pinned: bool,
+}
+
+fn child_args(cli: &Cli, role: &str, hop: &Hop) -> Vec<String> {
     let mut args = vec![
         "--role".into(),
         role.into(),
         "--width".into(),
-        w.to_string(),
+        hop.w.to_string(),
         "--height".into(),
-        h.to_string(),
+        hop.h.to_string(),
         "--bpp".into(),
-        bpp.to_string(),
+        hop.format.bytes_per_pixel().to_string(),
         "--samples".into(),
         cli.samples.to_string(),
+        "--recv".into(),
+        hop.recv.arg().into(),
+        "--spin-us".into(),
+        cli.spin_us.to_string(),
     ];
-    if spin {
-        args.push("--spin".into());
+    if hop.pinned {
+        args.extend(["--cpu".into(), "1".into()]);
     }
     args
 }
 
-fn hop_iox(
-    cli: &Cli,
-    scratch: &Scratch,
-    w: u32,
-    h: u32,
-    format: PixelFormat,
-    spin: bool,
-) -> Result<Stats> {
-    let bpp = format.bytes_per_pixel();
-    let ports = iox_open("bench-pub")?;
-    let publisher = ports.pubsub.publisher_builder().create().map_err(e)?;
-    let notifier = ports.event.notifier_builder().create().map_err(e)?;
-    let (child, out) = spawn_child(scratch, &child_args(cli, "iox-sub", w, h, bpp, spin))?;
+fn hop_iox(cli: &Cli, scratch: &Scratch, hop: &Hop) -> Result<Stats> {
+    let node = schemas::create_node("bench-pub")?;
+    let outbox = schemas::frames(&node)?.publisher()?;
+    let (child, out) = spawn_child(scratch, &child_args(cli, "iox-sub", hop))?;
+    let _pin = PinGuard::new(hop.pinned);
     let period = Duration::from_secs_f64(1.0 / cli.rate_hz);
-    let len = w as usize * h as usize * bpp;
     let mut next = Instant::now();
     // A few more than the child needs, in case the first ones raced its subscription.
     for seq in 0..(cli.samples + WARMUP + 50) as u64 {
         next += period;
         std::thread::sleep(next.saturating_duration_since(Instant::now()));
-        let mut sample = publisher.loan_uninit().map_err(e)?;
-        let frame = sample.payload_mut().as_mut_ptr();
-        // SAFETY: as in schemas::Outbox::publish: header fields written through raw pointers,
-        // the pixel bytes are shared memory iceoryx2 zero-filled at creation.
-        let sample = unsafe {
-            std::ptr::addr_of_mut!((*frame).version).write(schemas::SCHEMA_VERSION);
-            std::ptr::addr_of_mut!((*frame).format).write(format as u32);
-            std::ptr::addr_of_mut!((*frame).width).write(w);
-            std::ptr::addr_of_mut!((*frame).height).write(h);
-            std::ptr::addr_of_mut!((*frame).seq).write(seq);
-            let px = std::slice::from_raw_parts_mut(
-                std::ptr::addr_of_mut!((*frame).pixels) as *mut u8,
-                len,
-            );
-            px.fill(seq as u8);
-            // The frame is ready: the hop starts now.
-            std::ptr::addr_of_mut!((*frame).capture_ns).write(schemas::monotonic_ns());
-            sample.assume_init()
+        let header = schemas::FrameHeader {
+            source_kind: schemas::SourceKind::Synthetic,
+            source_id: 0,
+            format: hop.format,
+            width: hop.w,
+            height: hop.h,
+            seq,
+            capture_ns: 0,
+            world_ns: 0,
+            ego_speed_mps: f32::NAN,
+            camera: schemas::CameraIntrinsics::UNKNOWN,
         };
-        sample.send().map_err(e)?;
-        let _ = notifier.notify();
+        // Loan, fill in place, then stamp: the hop starts when the frame is ready.
+        outbox.publish(&header, |px| {
+            px.fill(seq as u8);
+            stamp(px);
+        })?;
     }
-    Ok(stats(child_result(child, out)?))
+    child_result(child, out)
 }
 
-fn hop_uds(
-    cli: &Cli,
-    scratch: &Scratch,
-    w: u32,
-    h: u32,
-    format: PixelFormat,
-    spin: bool,
-) -> Result<Stats> {
-    let bpp = format.bytes_per_pixel();
-    let path = scratch.path(&format!("bench-{w}x{h}.sock"));
+fn hop_uds(cli: &Cli, scratch: &Scratch, hop: &Hop) -> Result<Stats> {
+    let bpp = hop.format.bytes_per_pixel();
+    let path = scratch.path(&format!("bench-{}x{}.sock", hop.w, hop.h));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path).with_context(|| format!("bind {}", path.display()))?;
-    let mut args = child_args(cli, "uds-sub", w, h, bpp, spin);
+    let mut args = child_args(cli, "uds-sub", hop);
     args.extend(["--socket".into(), path.display().to_string()]);
     let mut child = Command::new(std::env::current_exe()?)
         .args(&args)
@@ -343,7 +540,8 @@ fn hop_uds(
     );
     let mut line = String::new();
     out.read_line(&mut line)?;
-    let len = w as usize * h as usize * bpp;
+    let _pin = PinGuard::new(hop.pinned);
+    let len = hop.w as usize * hop.h as usize * bpp;
     let mut buf = vec![0u8; 16 + len];
     let period = Duration::from_secs_f64(1.0 / cli.rate_hz);
     let mut next = Instant::now();
@@ -356,7 +554,7 @@ fn hop_uds(
         stream.write_all(&buf)?;
     }
     let _ = std::fs::remove_file(&path);
-    Ok(stats(child_result(child, out)?))
+    child_result(child, out)
 }
 
 /// utime + stime of a process in clock ticks, and its peak RSS in kB.
@@ -621,59 +819,133 @@ fn main() -> Result<()> {
         cli.samples,
         cli.rate_hz
     ));
-    md.push_str(
+    md.push_str(&format!(
         "Receiver modes: *woken* = the receiver sleeps until woken (iceoryx2 listener, blocking socket read), \
-         as dualdrive's processes run; *polling* (only with --with-polling) = the receiver spins \
-         (transport cost without the wake-up). On a loaded 2-core machine the p99 tails are the \
-         scheduler's; the p50 ratio is the steadier comparison.\n\n",
-    );
-    md.push_str("## Per-hop latency\n\n| frame | transport | receiver | n | p50 µs | p99 µs | max µs |\n|---|---|---|---|---|---|---|\n");
-    println!("| frame | transport | receiver | n | p50 µs | p99 µs | max µs |");
-    let mut ratios = Vec::new();
-    let modes: &[bool] = if cli.with_polling {
+         as dualdrive's processes ran before; *spin-then-block* = the receiver sleeps until {half} µs before \
+         the frame it expects (the stream's period, learnt from the arrivals), polls across the arrival for \
+         at most {spin} µs, then sleeps until woken (`Inbox::wait_expected`; the socket receiver gets the same \
+         treatment with non-blocking reads): what dualdrive's processes do by default (`DUALDRIVE_SPIN_US`); \
+         *polling* (only with --with-polling) = the receiver never sleeps. *pinned* rows: publisher on CPU 0, \
+         receiver on CPU 1. rx CPU = the receiver's CPU use over the measurement, % of one core. On a loaded \
+         2-core machine the p99 tails are the scheduler's.\n\n",
+        half = cli.spin_us / 2,
+        spin = cli.spin_us
+    ));
+    let header = "| frame | transport | receiver | pinned | n | p50 µs | p99 µs | max µs | rx CPU % | caught spinning % |";
+    md.push_str(&format!(
+        "## Per-hop latency\n\n{header}\n|---|---|---|---|---|---|---|---|---|---|\n"
+    ));
+    println!("{header}");
+    let mut recvs = vec![Recv::Woken, Recv::SpinBlock];
+    if cli.with_polling {
+        recvs.push(Recv::Polling);
+    }
+    let pins: &[bool] = if cli.with_pinning {
         &[false, true]
     } else {
         &[false]
     };
-    for &spin in modes {
-        for (label, w, h, format) in [
-            ("160x120 gray8", 160, 120, PixelFormat::Gray8),
-            ("640x480 rgb8", 640, 480, PixelFormat::Rgb8),
-        ] {
-            let iox = hop_iox(&cli, &scratch, w, h, format, spin)?;
-            let uds = hop_uds(&cli, &scratch, w, h, format, spin)?;
-            let mode = if spin { "polling" } else { "woken" };
-            for (t, s) in [("iceoryx2", &iox), ("unix socket copy", &uds)] {
-                let row = format!(
-                    "| {label} | {t} | {mode} | {} | {:.1} | {:.1} | {:.1} |\n",
-                    s.n, s.p50_us, s.p99_us, s.max_us
-                );
-                print!("{row}");
-                md.push_str(&row);
+    let mut hops_json = Vec::new();
+    let mut results: Vec<(Hop, Stats, Stats)> = Vec::new();
+    for &pinned in pins {
+        for &recv in &recvs {
+            for (label, w, h, format) in [
+                ("160x120 gray8", 160, 120, PixelFormat::Gray8),
+                ("640x480 rgb8", 640, 480, PixelFormat::Rgb8),
+            ] {
+                let hop = Hop {
+                    w,
+                    h,
+                    format,
+                    recv,
+                    pinned,
+                };
+                let iox = hop_iox(&cli, &scratch, &hop)?;
+                let uds = hop_uds(&cli, &scratch, &hop)?;
+                for (t, s) in [("iceoryx2", &iox), ("unix socket copy", &uds)] {
+                    let row = format!(
+                        "| {label} | {t} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {} |\n",
+                        recv.label(),
+                        if pinned { "yes" } else { "no" },
+                        s.n,
+                        s.p50_us,
+                        s.p99_us,
+                        s.max_us,
+                        s.cpu_pct,
+                        if s.caught_pct.is_nan() {
+                            "–".to_string()
+                        } else {
+                            format!("{:.0}", s.caught_pct)
+                        }
+                    );
+                    print!("{row}");
+                    md.push_str(&row);
+                    hops_json.push(json!({
+                        "frame": label, "transport": t, "receiver": recv.label(), "pinned": pinned,
+                        "n": s.n, "p50_us": s.p50_us, "p99_us": s.p99_us, "max_us": s.max_us,
+                        "rx_cpu_pct": s.cpu_pct, "caught_pct": s.caught_pct,
+                    }));
+                }
+                results.push((hop, iox, uds));
             }
-            ratios.push((
-                format!("{label} ({mode})"),
-                uds.p99_us / iox.p99_us.max(1e-3),
-                uds.p50_us / iox.p50_us.max(1e-3),
-                iox.p99_us,
-            ));
         }
     }
-    md.push('\n');
-    for (label, r99, r50, p99) in &ratios {
-        let line = format!(
-            "- {label}: socket/iceoryx2 = {r99:.1}x at p99, {r50:.1}x at p50; iceoryx2 p99 {p99:.0} µs{}\n",
-            if label.starts_with("640") {
-                format!(" (target ≥ 10x: {})", if *r99 >= 10.0 { "met" } else { "NOT met" })
-            } else {
-                String::new()
-            }
-        );
-        print!("{line}");
-        md.push_str(&line);
+    md.push_str("\n## Ratios (socket p99 / iceoryx2 p99), 640x480 RGB\n\n");
+    let mut verdicts = Vec::new();
+    for &pinned in pins {
+        let find = |recv: Recv| {
+            results
+                .iter()
+                .find(|(h, _, _)| h.w == 640 && h.recv == recv && h.pinned == pinned)
+        };
+        let pin_label = if pinned { ", pinned" } else { "" };
+        for &recv in &recvs {
+            let Some((_, iox, uds)) = find(recv) else {
+                continue;
+            };
+            let line = format!(
+                "- {} both{pin_label}: {:.1}x at p99, {:.1}x at p50 (iceoryx2 p50/p99 {:.1}/{:.1} µs, socket {:.1}/{:.1} µs)\n",
+                recv.label(),
+                uds.p99_us / iox.p99_us.max(1e-3),
+                uds.p50_us / iox.p50_us.max(1e-3),
+                iox.p50_us,
+                iox.p99_us,
+                uds.p50_us,
+                uds.p99_us
+            );
+            print!("{line}");
+            md.push_str(&line);
+        }
+        if let (Some((_, iox_spin, _)), Some((_, _, uds_woken))) =
+            (find(Recv::SpinBlock), find(Recv::Woken))
+        {
+            let r = uds_woken.p99_us / iox_spin.p99_us.max(1e-3);
+            let line = format!(
+                "- iceoryx2 spin-then-block vs the socket copy as it was run (woken){pin_label}: {r:.1}x at p99 (target ≥ 10x: {})\n",
+                if r >= 10.0 { "met" } else { "NOT met" }
+            );
+            print!("{line}");
+            md.push_str(&line);
+            verdicts.push(json!({"pinned": pinned, "ratio_p99_spin_vs_socket_woken": r}));
+        }
     }
+    let mut report = json!({
+        "load_average_start": load.split_whitespace().take(3).collect::<Vec<_>>().join(" "),
+        "spin_us": cli.spin_us,
+        "samples": cli.samples,
+        "rate_hz": cli.rate_hz,
+        "hops": hops_json,
+        "verdicts": verdicts,
+    });
     if !cli.skip_e2e {
         let r = e2e(&cli, &scratch)?;
+        let st = |s: &Stats| json!({"n": s.n, "p50_ms": s.p50_us / 1e3, "p99_ms": s.p99_us / 1e3, "max_ms": s.max_us / 1e3});
+        report["e2e"] = json!({
+            "seconds": r.seconds, "frames": r.frames,
+            "steer_key": st(&r.steer), "brake_key": st(&r.brake), "both": st(&r.stats),
+            "steer_inference": st(&r.inf_steer), "brake_inference": st(&r.inf_brake),
+            "processes": r.rows.iter().map(|p| json!({"name": p.name, "cpu_pct": p.cpu_pct, "peak_rss_mb": p.peak_rss_mb})).collect::<Vec<_>>(),
+        });
         md.push_str(&format!(
             "\n## End to end at 30 fps, both models\n\nframe-server (synthetic 160x120 gray, 30 fps) → steer-proc ({}) + brake-proc ({}) → actuator (--output sim); \
              {:.1} s after warm-up, {} frames. Latency = key state time − frame capture time (same monotonic clock), first decision per frame.\n\n",
@@ -746,6 +1018,19 @@ fn main() -> Result<()> {
         );
         print!("{v}");
         md.push_str(&v);
+    }
+    report["load_average_end"] = json!(std::fs::read_to_string("/proc/loadavg")
+        .unwrap_or_default()
+        .split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" "));
+    if let Some(path) = &cli.json {
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir).ok();
+        }
+        std::fs::write(path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("cannot write {}", path.display()))?;
     }
     if let Some(dir) = cli.out.parent() {
         std::fs::create_dir_all(dir).ok();
