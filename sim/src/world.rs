@@ -133,6 +133,9 @@ pub struct World {
     pulse: Option<Pulse>,
     /// World time until which the expert drives after an intervention.
     takeover_until: f64,
+    /// The ego's speed when the takeover began: the human realigns the car without speeding
+    /// up, so the pilot gets it back in the state it lost it in, not at the road's limit.
+    takeover_speed: f64,
 }
 
 /// Largest integration step; `step` splits longer steps into equal parts of at most this.
@@ -203,6 +206,7 @@ impl World {
             next_pulse: 3.0,
             pulse: None,
             takeover_until: 0.0,
+            takeover_speed: f64::INFINITY,
         })
     }
 
@@ -305,6 +309,7 @@ impl World {
         self.ego.wheel = 0.0;
         self.pulse = None;
         self.takeover_until = self.time + self.cfg.takeover_s as f64;
+        self.takeover_speed = self.ego.v.max(3.0);
         tracing::debug!(time = self.time, "intervention");
     }
 
@@ -361,6 +366,9 @@ impl World {
         let steer = (-delta / max_wheel_angle(e.v)).clamp(-1.0, 1.0);
         // Speed: limiter, curves ahead (decelerating comfortably), and the lead vehicle.
         let mut v_target = self.cfg.speed_limit_mps as f64;
+        if self.in_takeover() {
+            v_target = v_target.min(self.takeover_speed);
+        }
         let mut a_curve = f64::INFINITY;
         let mut x = 0.0;
         while x < 120.0 {
@@ -716,10 +724,12 @@ mod tests {
         // the expert drives for 6 s, so 5 s of world time count one intervention.
         let mut w = World::new(WorldConfig::new(5, cond)).expect("world");
         let mut first = None;
+        let mut speed_at_failure = 0.0;
         for i in 0..150 {
             w.step(&hard_left, 1.0 / 30.0);
             if first.is_none() && w.stats().interventions == 1 {
                 first = Some(i);
+                speed_at_failure = w.ground_truth().speed_mps;
                 assert!(w.in_takeover());
             }
         }
@@ -727,6 +737,12 @@ mod tests {
         let s = w.stats();
         assert_eq!(s.interventions, 1, "{s:?}");
         assert!(s.takeover_s > 0.0 && w.ground_truth().lateral_offset_m.abs() < 1.0);
+        // The human did not speed up while realigning the car.
+        assert!(
+            w.ground_truth().speed_mps <= speed_at_failure + 0.5,
+            "{} after the takeover, {speed_at_failure} at the failure",
+            w.ground_truth().speed_mps
+        );
         // After the takeover the driver has the wheel again and fails again.
         for _ in 0..(6 * 30 + 120 - (150 - first)) {
             w.step(&hard_left, 1.0 / 30.0);
