@@ -29,10 +29,15 @@ pub struct ArbiterConfig {
     pub frame_deadline_ns: u64,
     /// |angle| below this is driven straight (no A/D).
     pub dead_band: f32,
-    /// A/D duty = gain * |angle|, capped at 1.
+    /// A/D duty = gain * |angle|, capped at 1. Above 1 it makes up for the keyboard's lag
+    /// (the wheel follows the held keys with a delay, so corners are entered late).
     pub steer_gain: f32,
     /// Pulses shorter than this are dropped (a key tap a game would not register).
     pub min_pulse_ns: u64,
+    /// Carry the steering a step could not express (a demand under the shortest pulse) into the
+    /// next steps (first-order sigma-delta), so that small steady angles still steer on average
+    /// instead of drifting; zero-mean jitter cancels in the carry.
+    pub steer_carry: bool,
     /// W duty on a straight when the speed is unknown.
     pub cruise_throttle: f32,
     /// Throttle (or target speed) is scaled by `1 - turn_slowdown * |angle|` in turns.
@@ -59,9 +64,10 @@ impl Default for ArbiterConfig {
             steer_deadline_ns: 150 * MS,
             brake_deadline_ns: 150 * MS,
             frame_deadline_ns: 150 * MS,
-            dead_band: 0.05,
-            steer_gain: 1.0,
+            dead_band: 0.01,
+            steer_gain: 1.5,
             min_pulse_ns: 2 * MS,
+            steer_carry: true,
             cruise_throttle: 0.6,
             turn_slowdown: 0.6,
             target_speed_mps: 14.0,
@@ -173,7 +179,24 @@ pub struct Arbiter {
     failsafe_since_ns: Option<u64>,
     /// Whether we were ever in a driving mode: at start-up there is nothing to brake for.
     ever_drove: bool,
+    carry: SteerCarry,
 }
+
+/// State of the steering carry: one step per steering command (one world tick in lockstep,
+/// one frame in realtime), however often a step's decision is recomputed.
+#[derive(Debug, Default, Clone, Copy)]
+struct SteerCarry {
+    /// Signed A/D duty (D positive) demanded but not yet emitted, in steps of full duty.
+    residual: f32,
+    /// The step (steering command's frame) `demand`/`emitted` belong to.
+    seq: Option<u64>,
+    demand: f32,
+    emitted: f32,
+}
+
+/// Per step, the carry forgets this share of itself (a ~0.7 s memory at 30 steps/s), so that a
+/// residual left from a curve does not fire long after it.
+const CARRY_LEAK: f32 = 0.05;
 
 impl Arbiter {
     pub fn new(cfg: ArbiterConfig, now_ns: u64) -> Self {
@@ -196,6 +219,7 @@ impl Arbiter {
             },
             failsafe_since_ns: None,
             ever_drove: false,
+            carry: SteerCarry::default(),
         }
     }
 
@@ -403,15 +427,45 @@ impl Arbiter {
         (fresh && self.ego_speed_mps.is_finite()).then_some(self.ego_speed_mps.max(0.0))
     }
 
-    fn steer_duty(&self, angle: f32, duty: &mut [f32; 5]) {
-        let a = angle.abs();
-        if a < self.cfg.dead_band {
-            return;
+    /// Signed A/D duty (D positive) the angle asks for: dead band, gain, cap at full duty.
+    fn steer_demand(&self, angle: f32) -> f32 {
+        if angle.abs() < self.cfg.dead_band {
+            return 0.0;
         }
-        let d = (a * self.cfg.steer_gain).min(1.0);
-        if angle < 0.0 {
-            duty[A] = d;
+        (angle * self.cfg.steer_gain).clamp(-1.0, 1.0)
+    }
+
+    /// The signed duty to emit for `demand` in the step of steering command `seq`.
+    fn carried_steer(&mut self, demand: f32, seq: Option<u64>) -> f32 {
+        if !self.cfg.steer_carry {
+            return demand;
+        }
+        let c = &mut self.carry;
+        let quantum = (self.cfg.min_pulse_ns as f64 / self.cfg.control_period_ns as f64) as f32;
+        if seq != c.seq {
+            // A new step: what the previous one demanded but did not emit carries over.
+            c.residual = ((c.residual + c.demand - c.emitted) * (1.0 - CARRY_LEAK))
+                .clamp(-2.0 * quantum, 2.0 * quantum);
+            c.seq = seq;
+        }
+        let want = demand + c.residual;
+        let emitted = if want.abs() < quantum {
+            0.0
         } else {
+            want.clamp(-1.0, 1.0)
+        };
+        c.demand = demand;
+        c.emitted = emitted;
+        emitted
+    }
+
+    fn steer_duty(&mut self, angle: f32, duty: &mut [f32; 5]) {
+        let seq = self.steer.map(|s| s.frame_seq);
+        let demand = self.steer_demand(angle);
+        let d = self.carried_steer(demand, seq);
+        if d < 0.0 {
+            duty[A] = -d;
+        } else if d > 0.0 {
             duty[D] = d;
         }
     }
@@ -427,6 +481,7 @@ impl Arbiter {
         let speed = self.speed_known(now_ns);
         match mode {
             ActuatorMode::Failsafe => {
+                self.carry = SteerCarry::default();
                 let braking = match (speed, self.failsafe_since_ns) {
                     (_, None) => false,
                     (Some(v), Some(_)) => v > self.cfg.stopped_speed_mps,
@@ -552,18 +607,96 @@ mod tests {
 
     #[test]
     fn steering_duty_is_proportional_with_dead_band() {
+        let gain = ArbiterConfig::default().steer_gain;
         let mut a = fresh(MS, -0.5, 0.0);
         let d = a.decide(MS);
-        assert!((d.duty[A] - 0.5).abs() < 1e-6);
+        assert!((d.duty[A] - 0.5 * gain).abs() < 1e-6);
         assert_eq!(d.duty[D], 0.0);
         let mut a = fresh(MS, 0.25, 0.0);
         let d = a.decide(MS);
-        assert!((d.duty[D] - 0.25).abs() < 1e-6);
-        let mut a = fresh(MS, 0.03, 0.0);
+        assert!((d.duty[D] - 0.25 * gain).abs() < 1e-6);
+        let mut a = fresh(MS, 0.005, 0.0);
         let d = a.decide(MS);
         assert_eq!(d.duty[A] + d.duty[D], 0.0, "inside the dead band");
         let mut a = fresh(MS, 1.7, 0.0);
         assert_eq!(a.decide(MS).duty[D], 1.0, "angle clamped");
+    }
+
+    /// Drives `steps` steering commands of `angle(step)` through the arbiter, deciding twice per
+    /// step (as the realtime loop does on inputs and period ends); returns the signed D - A
+    /// duty of each step's last decision.
+    fn steer_steps(cfg: ArbiterConfig, steps: u64, angle: impl Fn(u64) -> f32) -> Vec<f32> {
+        let mut a = Arbiter::new(cfg, 0);
+        let mut out = Vec::new();
+        for i in 1..=steps {
+            let t = i * 33 * MS;
+            a.on_frame(i, f32::NAN, t);
+            a.on_steer(steer(i, angle(i)), t);
+            a.on_brake(brake(i, 0.0), t);
+            a.update(t);
+            a.decide(t);
+            let d = a.decide(t + MS);
+            out.push(d.duty[D] - d.duty[A]);
+        }
+        out
+    }
+
+    #[test]
+    fn small_steady_angles_steer_on_average_through_the_carry() {
+        let quantum = 2.0 / 50.0; // min pulse / period
+        let gain = ArbiterConfig::default().steer_gain;
+        for angle in [0.012f32, 0.02, -0.025] {
+            let duty = steer_steps(ArbiterConfig::default(), 300, |_| angle);
+            let mean = duty.iter().sum::<f32>() / duty.len() as f32;
+            assert!(
+                (mean - gain * angle).abs() < 0.15 * gain * angle.abs(),
+                "angle {angle}: mean duty {mean}"
+            );
+            for d in &duty {
+                assert!(
+                    *d == 0.0 || (d.abs() >= quantum - 1e-6 && d.signum() == angle.signum()),
+                    "angle {angle}: pulse {d} shorter than the minimum or of the wrong sign"
+                );
+            }
+        }
+        // Without the carry such angles never steer (the drift this prevents).
+        let cfg = ArbiterConfig {
+            steer_carry: false,
+            ..ArbiterConfig::default()
+        };
+        assert!(steer_steps(cfg, 300, |_| 0.02).iter().all(|d| *d == 0.0));
+    }
+
+    #[test]
+    fn carry_cancels_zero_mean_jitter_and_passes_large_angles_through() {
+        let jitter = steer_steps(ArbiterConfig::default(), 300, |i| {
+            if i % 2 == 0 {
+                0.03
+            } else {
+                -0.03
+            }
+        });
+        let mean = jitter.iter().sum::<f32>() / jitter.len() as f32;
+        assert!(mean.abs() < 0.003, "jitter made a bias of {mean}");
+        let gain = ArbiterConfig::default().steer_gain;
+        let large = steer_steps(ArbiterConfig::default(), 50, |_| -0.4);
+        assert!(
+            large.iter().all(|d| (d + 0.4 * gain).abs() < 1e-6),
+            "{large:?}"
+        );
+    }
+
+    #[test]
+    fn failsafe_clears_the_carry() {
+        let mut a = fresh(MS, 0.015, 0.0);
+        a.decide(MS);
+        a.on_steer(steer(2, 0.015), 2 * MS);
+        a.decide(2 * MS);
+        assert!(a.carry.residual > 0.0);
+        a.update(500 * MS); // every input silent
+        assert_eq!(a.status().mode, ActuatorMode::Failsafe);
+        a.decide(500 * MS);
+        assert_eq!(a.carry.residual, 0.0);
     }
 
     #[test]

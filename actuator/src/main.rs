@@ -69,10 +69,18 @@ struct Cli {
     #[arg(long)]
     frame_deadline_ms: Option<u64>,
     /// |steering angle| under this drives straight (no A/D).
-    #[arg(long, default_value_t = 0.05)]
+    #[arg(long, default_value_t = 0.01)]
     dead_band: f32,
-    /// A/D duty = gain x |angle| (capped at 1).
-    #[arg(long, default_value_t = 1.0)]
+    /// Drop what a step cannot express (a demand under the 2 ms shortest pulse) instead of
+    /// carrying it into the next steps. With the carry (default), small steady angles still
+    /// steer on average; without it they never do (use with --dead-band 0.05 for the old
+    /// behaviour).
+    #[arg(long)]
+    no_steer_carry: bool,
+    /// A/D duty = gain x |angle| (capped at 1). Above 1 it makes up for the keyboard's lag (the
+    /// wheel follows held keys with a delay, so corners are entered late); 1.5 was the best of
+    /// 1.0-2.0 in closed loop on the simulator (seed 2, not the evaluation's seed).
+    #[arg(long, default_value_t = 1.5)]
     steer_gain: f32,
     /// W duty on a straight when the frames do not carry the ego speed.
     #[arg(long, default_value_t = 0.6)]
@@ -137,6 +145,7 @@ impl Cli {
             brake_deadline_ns: ms(self.brake_deadline_ms.unwrap_or(self.deadline_ms)),
             frame_deadline_ns: ms(self.frame_deadline_ms.unwrap_or(self.deadline_ms)),
             dead_band: unit("dead-band", self.dead_band)?,
+            steer_carry: !self.no_steer_carry,
             steer_gain: positive("steer-gain", self.steer_gain)?,
             cruise_throttle: unit("cruise-throttle", self.cruise_throttle)?,
             turn_slowdown: unit("turn-slowdown", self.turn_slowdown)?,

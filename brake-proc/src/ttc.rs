@@ -7,12 +7,20 @@
 //! `window_s` of the track (smoothing the per-frame noise of a monocular estimate); TTC is the
 //! smoothed distance over the closing speed, +inf when the vehicle is not closing faster than
 //! `min_closing_mps` or the track is too short to tell.
+//!
+//! A miss coasts on the track's prediction for up to `max_gap_s`, or for up to `danger_coast_s`
+//! while the prediction says the vehicle is closing with a TTC under `danger_ttc_s`: a car
+//! that was closing in fast cannot vanish in a few frames, but a small box near the camera's
+//! bottom edge or a night frame can drop out of the detector for longer than a distant one.
 
 /// Settings of the tracker.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct TrackConfig {
     pub window_s: f32,
     pub max_gap_s: f32,
+    /// Longer coasting through misses while the predicted TTC is under `danger_ttc_s`.
+    pub danger_coast_s: f32,
+    pub danger_ttc_s: f32,
     pub gate_m: f32,
     pub gate_fraction: f32,
     pub min_closing_mps: f32,
@@ -26,6 +34,8 @@ impl Default for TrackConfig {
         Self {
             window_s: 0.6,
             max_gap_s: 0.5,
+            danger_coast_s: 1.5,
+            danger_ttc_s: 2.5,
             gate_m: 2.0,
             gate_fraction: 0.25,
             min_closing_mps: 0.2,
@@ -121,7 +131,11 @@ impl Tracker {
     /// Feeds one frame: `time_s` (world time) and the nearest in-lane distance, if any.
     pub fn update(&mut self, time_s: f64, distance_m: Option<f32>) -> TrackState {
         if let Some(last) = self.last_time {
-            if time_s < last || time_s - last > f64::from(self.config.max_gap_s) {
+            let mut allowed = self.config.max_gap_s;
+            if time_s >= last && self.coast(time_s).ttc_s < self.config.danger_ttc_s {
+                allowed = allowed.max(self.config.danger_coast_s);
+            }
+            if time_s < last || time_s - last > f64::from(allowed) {
                 self.samples.clear();
             }
         }
@@ -147,7 +161,15 @@ impl Tracker {
         self.samples.push((time_s, d));
         self.last_time = Some(time_s);
         let window = f64::from(self.config.window_s);
-        self.samples.retain(|s| time_s - s.0 <= window);
+        // Keep the last window, but never fewer than min_samples: after a coast through misses
+        // the reacquired vehicle keeps its closing speed instead of starting from nothing.
+        let recent = self
+            .samples
+            .iter()
+            .filter(|s| time_s - s.0 <= window)
+            .count();
+        let keep = recent.max(self.config.min_samples).min(self.samples.len());
+        self.samples.drain(..self.samples.len() - keep);
 
         let span = self.samples.first().map_or(0.0, |s| time_s - s.0);
         let enough = self.samples.len() >= self.config.min_samples
@@ -240,16 +262,16 @@ mod tests {
     #[test]
     fn a_short_miss_coasts_on_the_prediction_and_a_long_one_ends_the_track() {
         let mut t = Tracker::new(TrackConfig::default());
-        // Closing at 10 m/s from 30 m, 10 frames per second.
+        // Closing at 10 m/s from 60 m, 10 frames per second: TTC ~5 s, not dangerous.
         let mut last = TrackState::NONE;
         for i in 0..5 {
-            last = t.update(i as f64 * 0.1, Some(30.0 - i as f32));
+            last = t.update(i as f64 * 0.1, Some(60.0 - i as f32));
         }
         assert!((last.closing_mps - 10.0).abs() < 0.5, "{last:?}");
         let coast = t.update(0.5, None);
-        assert!((coast.distance_m - 25.0).abs() < 0.5, "{coast:?}");
+        assert!((coast.distance_m - 55.0).abs() < 0.5, "{coast:?}");
         assert!(
-            coast.ttc_s.is_finite() && (coast.ttc_s - 2.5).abs() < 0.3,
+            coast.ttc_s.is_finite() && (coast.ttc_s - 5.5).abs() < 0.3,
             "{coast:?}"
         );
         // Past max_gap_s without a measurement: no track.
@@ -258,5 +280,30 @@ mod tests {
             gone.distance_m.is_nan() && gone.ttc_s.is_infinite(),
             "{gone:?}"
         );
+    }
+
+    #[test]
+    fn a_dangerous_track_coasts_longer_through_misses() {
+        let mut t = Tracker::new(TrackConfig::default());
+        // Closing at 8 m/s from 20 m: TTC ~2.3 s at the last sighting.
+        for i in 0..5 {
+            t.update(i as f64 * 0.1, Some(20.0 - 0.8 * i as f32));
+        }
+        // 1.0 s of misses (past max_gap_s): still tracked, nearer, braking-worthy.
+        let coast = t.update(1.4, None);
+        assert!((coast.distance_m - 8.8).abs() < 0.5, "{coast:?}");
+        assert!(coast.ttc_s < 1.5, "{coast:?}");
+        // Seen again where predicted: the same track continues.
+        let seen = t.update(1.5, Some(8.0));
+        assert!((seen.closing_mps - 8.0).abs() < 1.0, "{seen:?}");
+        // Gone past danger_coast_s: the track ends.
+        let gone = t.update(3.1, None);
+        assert!(gone.distance_m.is_nan(), "{gone:?}");
+        // A vehicle holding its distance ends after max_gap_s as before.
+        let mut t = Tracker::new(TrackConfig::default());
+        for i in 0..5 {
+            t.update(i as f64 * 0.1, Some(12.0));
+        }
+        assert!(t.update(1.0, None).distance_m.is_nan());
     }
 }

@@ -98,6 +98,10 @@ struct Cli {
     /// whitespace-separated string.
     #[arg(long, allow_hyphen_values = true)]
     brake_args: Option<String>,
+    /// Extra actuator flags for every session (e.g. "--no-steer-carry --dead-band 0.05"), one
+    /// whitespace-separated string, after the ones eval sets.
+    #[arg(long, allow_hyphen_values = true)]
+    actuator_args: Option<String>,
     /// Output directory (default: target/eval/<UTC time>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -158,6 +162,7 @@ fn bin_dir(cli: &Cli) -> Result<PathBuf> {
 struct Runner {
     bins: PathBuf,
     brake_args: Option<String>,
+    actuator_args: Option<String>,
     brake_model: PathBuf,
     clock: ClockArg,
     lockstep_deadline_ms: u64,
@@ -178,6 +183,10 @@ impl Runner {
         if s.brake == BrakeMode::Off {
             // brake-proc runs (the mode stays normal), but no brake level ever presses space.
             actuator.push_str(" --brake-threshold 1");
+        }
+        if let Some(extra) = &self.actuator_args {
+            actuator.push(' ');
+            actuator.push_str(extra);
         }
         let mut fsargs = format!(
             "--traffic {} --scenario {} --trace {}",
@@ -400,6 +409,7 @@ fn run(cli: &Cli) -> Result<bool> {
     let runner = Runner {
         bins: bin_dir(cli)?,
         brake_args: cli.brake_args.clone(),
+        actuator_args: cli.actuator_args.clone(),
         brake_model,
         clock: cli.clock,
         lockstep_deadline_ms: cli.lockstep_deadline_ms,
