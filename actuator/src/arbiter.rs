@@ -38,6 +38,10 @@ pub struct ArbiterConfig {
     /// next steps (first-order sigma-delta), so that small steady angles still steer on average
     /// instead of drifting; zero-mean jitter cancels in the carry.
     pub steer_carry: bool,
+    /// Lead (ns of the world clock): the A/D demand is `angle + lead * d(angle)/dt`, which
+    /// cancels a first-order lag of the same time constant between keys and wheel (the wheel
+    /// follows held keys with a delay, so corners are otherwise entered late). 0 = off.
+    pub steer_lead_ns: u64,
     /// W duty on a straight when the speed is unknown.
     pub cruise_throttle: f32,
     /// Throttle (or target speed) is scaled by `1 - turn_slowdown * |angle|` in turns.
@@ -68,6 +72,7 @@ impl Default for ArbiterConfig {
             steer_gain: 1.5,
             min_pulse_ns: 2 * MS,
             steer_carry: true,
+            steer_lead_ns: 0,
             cruise_throttle: 0.6,
             turn_slowdown: 0.6,
             target_speed_mps: 14.0,
@@ -180,7 +185,24 @@ pub struct Arbiter {
     /// Whether we were ever in a driving mode: at start-up there is nothing to brake for.
     ever_drove: bool,
     carry: SteerCarry,
+    lead: SteerLead,
+    /// World time of the latest frames by sequence number (the lead's clock), newest last.
+    frame_times: std::collections::VecDeque<(u64, u64)>,
 }
+
+/// State of the steering lead: the angle's rate of change over the world clock.
+#[derive(Debug, Default, Clone, Copy)]
+struct SteerLead {
+    seq: Option<u64>,
+    world_ns: Option<u64>,
+    angle: f32,
+    /// Smoothed d(angle)/dt in 1/s.
+    rate: f32,
+}
+
+/// Frames whose world time is remembered for the lead (a second at 30 fps, plenty for
+/// steer-proc's latency).
+const FRAME_TIMES: usize = 32;
 
 /// State of the steering carry: one step per steering command (one world tick in lockstep,
 /// one frame in realtime), however often a step's decision is recomputed.
@@ -220,7 +242,18 @@ impl Arbiter {
             failsafe_since_ns: None,
             ever_drove: false,
             carry: SteerCarry::default(),
+            lead: SteerLead::default(),
+            frame_times: std::collections::VecDeque::with_capacity(FRAME_TIMES),
         }
+    }
+
+    /// Records frame `seq`'s world time (the simulator's clock, or the capture time), the clock
+    /// the steering lead differentiates over.
+    pub fn on_frame_time(&mut self, seq: u64, world_ns: u64) {
+        if self.frame_times.len() == FRAME_TIMES {
+            self.frame_times.pop_front();
+        }
+        self.frame_times.push_back((seq, world_ns));
     }
 
     pub fn config(&self) -> &ArbiterConfig {
@@ -459,8 +492,43 @@ impl Arbiter {
         emitted
     }
 
+    /// `angle` plus the lead term, the rate measured between steering commands' frames.
+    fn led_angle(&mut self, angle: f32, seq: Option<u64>) -> f32 {
+        if self.cfg.steer_lead_ns == 0 {
+            return angle;
+        }
+        let l = &mut self.lead;
+        if seq != l.seq {
+            let world = seq.and_then(|q| {
+                self.frame_times
+                    .iter()
+                    .rev()
+                    .find(|(fs, _)| *fs == q)
+                    .map(|(_, t)| *t)
+            });
+            let rate = match (world, l.world_ns) {
+                // Consecutive commands no further apart than a few frames: a rate; otherwise
+                // (start, a restart, a long gap) none.
+                (Some(t), Some(prev)) if t > prev && t - prev <= 200 * MS => {
+                    (angle - l.angle) / ((t - prev) as f32 * 1e-9)
+                }
+                _ => 0.0,
+            };
+            // Halve the per-frame noise of a differentiated model output.
+            l.rate = 0.5 * l.rate + 0.5 * rate;
+            *l = SteerLead {
+                seq,
+                world_ns: world,
+                angle,
+                rate: l.rate,
+            };
+        }
+        angle + self.cfg.steer_lead_ns as f32 * 1e-9 * l.rate
+    }
+
     fn steer_duty(&mut self, angle: f32, duty: &mut [f32; 5]) {
         let seq = self.steer.map(|s| s.frame_seq);
+        let angle = self.led_angle(angle, seq);
         let demand = self.steer_demand(angle);
         let d = self.carried_steer(demand, seq);
         if d < 0.0 {
@@ -482,6 +550,7 @@ impl Arbiter {
         match mode {
             ActuatorMode::Failsafe => {
                 self.carry = SteerCarry::default();
+                self.lead = SteerLead::default();
                 let braking = match (speed, self.failsafe_since_ns) {
                     (_, None) => false,
                     (Some(v), Some(_)) => v > self.cfg.stopped_speed_mps,
@@ -684,6 +753,33 @@ mod tests {
             large.iter().all(|d| (d + 0.4 * gain).abs() < 1e-6),
             "{large:?}"
         );
+    }
+
+    #[test]
+    fn steering_lead_lifts_a_rising_angle_and_settles_on_a_steady_one() {
+        let cfg = ArbiterConfig {
+            steer_lead_ns: 180 * MS,
+            steer_carry: false,
+            ..ArbiterConfig::default()
+        };
+        let gain = cfg.steer_gain;
+        let mut a = Arbiter::new(cfg, 0);
+        let frame_ns = 33_333_333;
+        let angle = |i: u64| (i.min(10) as f32 * 0.03).min(0.3);
+        let mut duty = Vec::new();
+        for i in 1..=40u64 {
+            let t = i * frame_ns;
+            a.on_frame(i, f32::NAN, t);
+            a.on_frame_time(i, t);
+            a.on_steer(steer(i, angle(i)), t);
+            a.on_brake(brake(i, 0.0), t);
+            a.update(t);
+            duty.push(a.decide(t).duty[D]);
+        }
+        // Rising at 0.9/s: ahead of the plain gain x angle by up to ~lead x rate.
+        assert!(duty[8] > gain * angle(9) + 0.05, "{duty:?}");
+        // Steady: the lead term has decayed.
+        assert!((duty[39] - gain * 0.3).abs() < 0.01, "{duty:?}");
     }
 
     #[test]

@@ -77,6 +77,10 @@ struct Cli {
     /// behaviour).
     #[arg(long)]
     no_steer_carry: bool,
+    /// Steering lead in ms of the world clock: A/D follow angle + lead x d(angle)/dt, making up
+    /// for the lag between held keys and the wheel (0 = off).
+    #[arg(long, default_value_t = 0)]
+    steer_lead_ms: u64,
     /// A/D duty = gain x |angle| (capped at 1). Above 1 it makes up for the keyboard's lag (the
     /// wheel follows held keys with a delay, so corners are entered late); 1.5 was the best of
     /// 1.0-2.0 in closed loop on the simulator (seed 2, not the evaluation's seed).
@@ -146,6 +150,7 @@ impl Cli {
             frame_deadline_ns: ms(self.frame_deadline_ms.unwrap_or(self.deadline_ms)),
             dead_band: unit("dead-band", self.dead_band)?,
             steer_carry: !self.no_steer_carry,
+            steer_lead_ns: ms(self.steer_lead_ms),
             steer_gain: positive("steer-gain", self.steer_gain)?,
             cruise_throttle: unit("cruise-throttle", self.cruise_throttle)?,
             turn_slowdown: unit("turn-slowdown", self.turn_slowdown)?,
@@ -476,6 +481,7 @@ fn run(
             }
             last_frame = Some(frame.seq);
             arb.on_frame(frame.seq, frame.ego_speed_mps, now);
+            arb.on_frame_time(frame.seq, frame.world_ns);
             inputs = true;
         }
         steer_in.clear_wakeups();

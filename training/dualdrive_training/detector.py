@@ -325,6 +325,9 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
     valid = [v for v in ap.values() if not math.isnan(v)]
     # in-lane within near_m, class-agnostic
     tp_n = fn_n = fp_n = 0
+    bin_edges = [0.0, 10.0, 20.0, 30.0, near_m]
+    bin_hit = [0] * (len(bin_edges) - 1)
+    bin_n = [0] * (len(bin_edges) - 1)
     for d, g in zip(dets, gts):
         keep = d["scores"] >= score_thr
         db = d["boxes"][keep]
@@ -338,6 +341,12 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
             covered = (iou[roi] >= iou_thr).any(dim=1) if len(db) else torch.zeros(int(roi.sum()), dtype=torch.bool)
             tp_n += int(covered.sum())
             fn_n += int((~covered).sum())
+            # Which distances are missed (far, small boxes or near, truncated ones).
+            for dist, hit in zip(g["distance"][roi].tolist(), covered.tolist()):
+                k = next((i for i in range(len(bin_n)) if dist < bin_edges[i + 1]),
+                         len(bin_n) - 1)
+                bin_n[k] += 1
+                bin_hit[k] += int(hit)
         if len(db):
             best_iou, best_g = (iou.max(dim=0) if len(g["boxes"]) else
                                 (torch.zeros(len(db)), torch.zeros(len(db), dtype=torch.long)))
@@ -351,4 +360,8 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
             f"in_lane_{int(near_m)}m_recall": recall,
             f"in_lane_{int(near_m)}m_precision": precision,
             f"in_lane_{int(near_m)}m_gt": tp_n + fn_n,
+            f"in_lane_{int(near_m)}m_recall_by_distance": {
+                f"{bin_edges[i]:.0f}-{bin_edges[i + 1]:.0f}m":
+                    (bin_hit[i] / bin_n[i] if bin_n[i] else float("nan"))
+                for i in range(len(bin_n))},
             "score_threshold": score_thr}

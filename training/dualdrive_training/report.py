@@ -58,6 +58,10 @@ def detector_table(m: dict) -> str:
     for thr, r in t.get("at_thresholds", {}).items():
         lines.append(f"| score >= {thr}: in-lane <= 40 m recall / precision | "
                      f"{r['in_lane_40m_recall']:.3f} / {r['in_lane_40m_precision']:.3f} |")
+        by_distance = r.get("in_lane_40m_recall_by_distance")
+        if by_distance:
+            cells = ", ".join(f"{k} {v:.2f}" for k, v in by_distance.items())
+            lines.append(f"| score >= {thr}: recall by distance | {cells} |")
     return "\n".join(lines)
 
 

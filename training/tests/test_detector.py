@@ -1,3 +1,5 @@
+import math
+
 import torch
 from torchvision.models.detection._utils import BoxCoder
 from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
@@ -47,3 +49,14 @@ def test_perfect_detections_score_full_map_and_recall():
     r = evaluate_detections(dets, gts)
     assert r["mAP@0.5"] == 1.0
     assert r["in_lane_40m_recall"] == 1.0 and r["in_lane_40m_precision"] == 1.0
+
+
+def test_recall_by_distance_names_the_missed_range():
+    boxes = torch.tensor([[0.4, 0.5, 0.55, 0.65], [0.45, 0.45, 0.5, 0.5]])
+    gts = [{"boxes": boxes, "labels": torch.tensor([1, 1]),
+            "in_lane": torch.tensor([True, True]), "distance": torch.tensor([5.0, 35.0])}]
+    # Only the near car is detected.
+    dets = [{"boxes": boxes[:1], "scores": torch.tensor([0.9]), "labels": torch.tensor([1])}]
+    r = evaluate_detections(dets, gts)["in_lane_40m_recall_by_distance"]
+    assert r["0-10m"] == 1.0 and r["30-40m"] == 0.0
+    assert math.isnan(r["10-20m"]) and math.isnan(r["20-30m"])
