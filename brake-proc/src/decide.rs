@@ -190,6 +190,18 @@ impl Decider {
                 lowest = Some(det);
             }
             if let Some(e) = estimate_distance(camera, &det.bbox, &self.config.estimate) {
+                tracing::trace!(
+                    score = det.score,
+                    x1 = det.bbox.x1,
+                    y1 = det.bbox.y1,
+                    x2 = det.bbox.x2,
+                    y2 = det.bbox.y2,
+                    distance_m = e.distance_m,
+                    ground_m = ?e.ground_m,
+                    width_m = ?e.width_m,
+                    rule = ?e.rule,
+                    "in-lane vehicle"
+                );
                 if nearest.is_none_or(|(d, _)| e.distance_m < d) {
                     nearest = Some((e.distance_m, det));
                 }

@@ -391,9 +391,11 @@ pub fn install_panic_hook() {
 
 /// Installs a SIGINT/SIGTERM/SIGHUP handler (ctrlc, on its own thread) that releases all
 /// registered keys and exits with status 130. Fails when the process already has a ctrlc
-/// handler: then call [`release_all_registered`] from that one.
+/// handler: then call [`release_all_registered`] from that one. A disposition inherited from
+/// the parent (SIG_IGN for a background job or under nohup) is replaced: `try_set_handler`
+/// refused it, so `os-keys hold` failed when started from a non-interactive script.
 pub fn install_signal_handler() -> Result<(), KeyError> {
-    ctrlc::try_set_handler(|| {
+    ctrlc::set_handler(|| {
         let n = release_all_registered();
         eprintln!("os-keys: signal received, released {n} held key(s)");
         std::process::exit(130);

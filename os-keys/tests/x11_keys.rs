@@ -2,6 +2,7 @@
 //! KeyPress/KeyRelease, like xev) under a private Xvfb; every exit path releases.
 //! Skips (prints SKIP, passes) where Xvfb cannot be started.
 
+use std::os::unix::process::CommandExt;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
@@ -95,11 +96,19 @@ fn keys_arrive_at_an_x_client_and_are_always_released() {
 
     // Another process: SIGTERM releases; after SIGKILL, `os-keys release` does.
     let bin = env!("CARGO_BIN_EXE_os-keys");
-    let mut child = Command::new(bin)
-        .args(["--display", d, "hold", "a", "--seconds", "30"])
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("os-keys hold");
+    // Started as a script's background job is: SIGINT ignored, inherited (the handler must
+    // still be installed).
+    let mut hold = Command::new(bin);
+    hold.args(["--display", d, "hold", "a", "--seconds", "30"])
+        .stdout(Stdio::null());
+    // SAFETY: only async-signal-safe signal(2) between fork and exec.
+    unsafe {
+        hold.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let mut child = hold.spawn().expect("os-keys hold");
     expect(&win, true, sym(Key::A));
     // SAFETY: kill(2) on our own child.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
