@@ -59,6 +59,10 @@ pub struct ArbiterConfig {
     pub failsafe_brake_ns: u64,
     /// Brake levels above this brake (space, W released).
     pub brake_threshold: f32,
+    /// Brake levels above `brake_threshold` but under this only lift off the throttle (coast,
+    /// no space): brake-proc's gentle early stage (a following gap just under its time gap, a
+    /// TTC just under its start) is a throttle matter, not a brake press.
+    pub coast_threshold: f32,
 }
 
 impl Default for ArbiterConfig {
@@ -82,6 +86,7 @@ impl Default for ArbiterConfig {
             stopped_speed_mps: 0.3,
             failsafe_brake_ns: 3000 * MS,
             brake_threshold: 0.05,
+            coast_threshold: 0.25,
         }
     }
 }
@@ -573,9 +578,11 @@ impl Arbiter {
                     _ => 0.0,
                 };
                 if brake > self.cfg.brake_threshold {
-                    // Braking beats throttle.
+                    // Braking beats throttle; a gentle level only coasts.
                     d.brake = brake;
-                    d.duty[SPACE] = brake;
+                    if brake >= self.cfg.coast_threshold {
+                        d.duty[SPACE] = brake;
+                    }
                 } else {
                     let (target, open_loop) = match mode {
                         ActuatorMode::Degraded => {
@@ -780,6 +787,16 @@ mod tests {
         assert!(duty[8] > gain * angle(9) + 0.05, "{duty:?}");
         // Steady: the lead term has decayed.
         assert!((duty[39] - gain * 0.3).abs() < 0.01, "{duty:?}");
+    }
+
+    #[test]
+    fn a_gentle_brake_level_coasts_and_a_firm_one_presses_space() {
+        let d = fresh(MS, 0.0, 0.15).decide(MS);
+        assert_eq!((d.duty[W], d.duty[SPACE]), (0.0, 0.0), "coast: {d:?}");
+        assert!((d.brake - 0.15).abs() < 1e-6);
+        let d = fresh(MS, 0.0, 0.6).decide(MS);
+        assert_eq!(d.duty[W], 0.0);
+        assert!((d.duty[SPACE] - 0.6).abs() < 1e-6);
     }
 
     #[test]

@@ -109,6 +109,10 @@ struct Cli {
     /// Brake levels above this press space (and release W).
     #[arg(long, default_value_t = 0.05)]
     brake_threshold: f32,
+    /// Brake levels over --brake-threshold but under this only release W (coast, no space):
+    /// brake-proc's gentle early stage is a throttle matter, not a brake press.
+    #[arg(long, default_value_t = 0.25)]
+    coast_threshold: f32,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
@@ -160,6 +164,7 @@ impl Cli {
             stopped_speed_mps: positive("stopped-speed", self.stopped_speed)?,
             failsafe_brake_ns: ms(self.failsafe_brake_ms),
             brake_threshold: unit("brake-threshold", self.brake_threshold)?,
+            coast_threshold: unit("coast-threshold", self.coast_threshold)?,
             ..ArbiterConfig::default()
         })
     }

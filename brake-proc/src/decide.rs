@@ -75,6 +75,26 @@ pub fn ramp(value: f32, full: f32, start: f32) -> f32 {
     (start - value) / (start - full)
 }
 
+/// A vehicle ahead in the ego lane closes at most this much faster than the ego drives (it
+/// may back up slowly; traffic in the ego lane does not come head-on).
+pub const MAX_CLOSING_OVER_EGO_MPS: f32 = 2.0;
+
+/// The track's TTC with its closing speed capped at the ego speed + [`MAX_CLOSING_OVER_EGO_MPS`]
+/// when the ego speed is known: a faster closing speed comes from a jumping distance estimate
+/// or a vehicle crossing the lane (a crossing street, an oncoming car in a curve), and
+/// braking for it is a false alarm. Without the ego speed (a real game) the TTC is as tracked.
+pub fn plausible_ttc(track: &TrackState, speed_mps: f32) -> f32 {
+    if !speed_mps.is_finite() || !track.ttc_s.is_finite() {
+        return track.ttc_s;
+    }
+    let cap = speed_mps.max(0.0) + MAX_CLOSING_OVER_EGO_MPS;
+    if track.closing_mps <= cap {
+        track.ttc_s
+    } else {
+        track.distance_m / cap
+    }
+}
+
 /// Distance thresholds `(d_full, d_start)` at ego speed `speed_mps`.
 pub fn distance_thresholds(config: &DecisionConfig, speed_mps: f32) -> (f32, f32) {
     let v = speed_mps.max(0.0);
@@ -238,7 +258,9 @@ impl Decider {
                     .unwrap_or(0.0);
                 let (d_full, d_start) = distance_thresholds(&self.config, speed_mps);
                 let by_distance = ramp(track.distance_m, d_full, d_start);
-                let by_ttc = ramp(track.ttc_s, self.config.ttc_full_s, self.config.ttc_start_s);
+                let ttc = plausible_ttc(&track, speed_mps);
+                decision.ttc_s = ttc;
+                let by_ttc = ramp(ttc, self.config.ttc_full_s, self.config.ttc_start_s);
                 decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
             }
         }
@@ -284,6 +306,28 @@ mod tests {
             LaneRegion::default(),
             Tracker::new(TrackConfig::default()),
         )
+    }
+
+    #[test]
+    fn an_implausibly_fast_closing_speed_is_capped_by_the_ego_speed() {
+        let track = TrackState {
+            distance_m: 28.0,
+            closing_mps: 25.0,
+            ttc_s: 28.0 / 25.0,
+        };
+        // The ego at 5.6 m/s cannot close 25 m/s on traffic in its lane: TTC 28 / 7.6 s.
+        let ttc = plausible_ttc(&track, 5.6);
+        assert!((ttc - 28.0 / 7.6).abs() < 1e-4, "{ttc}");
+        assert_eq!(ramp(ttc, 1.5, 3.0), 0.0, "no brake for it");
+        // A plausible closing speed (a stopped car ahead) is left alone ...
+        let stopped = TrackState {
+            distance_m: 20.0,
+            closing_mps: 14.0,
+            ttc_s: 20.0 / 14.0,
+        };
+        assert_eq!(plausible_ttc(&stopped, 14.0), stopped.ttc_s);
+        // ... and without the ego speed nothing is capped.
+        assert_eq!(plausible_ttc(&track, f32::NAN), track.ttc_s);
     }
 
     #[test]
@@ -415,7 +459,7 @@ mod tests {
         for i in 0..10 {
             let t = i as f64 / 30.0;
             let forward = 30.0 - 15.0 * t as f32;
-            last = Some(d.decide(&[car_at(&cam, forward, 0.8)], &cam, t, 0.0));
+            last = Some(d.decide(&[car_at(&cam, forward, 0.8)], &cam, t, 15.0));
         }
         let last = last.unwrap();
         assert!(last.ttc_s > 1.5 && last.ttc_s < 2.2, "{last:?}");

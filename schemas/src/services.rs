@@ -841,16 +841,24 @@ mod tests {
         let _guard = waitset
             .attach_notification(inbox.listener())
             .expect("attach");
-        // Learn a 5 ms stream, then let it stop: the wait must still end at its timeout.
-        for _ in 0..6 {
+        // Learn a 5 ms stream, then let it stop: the wait must still end at its timeout. On a
+        // loaded machine a sleep can overrun and restart the learning, so send until it is
+        // steady (6 regular intervals), within a bound.
+        for _ in 0..300 {
             outbox.send(SteerCommand::new()).expect("send");
             assert!(inbox
                 .wait_expected(&waitset, &mut predictor, spin, Duration::from_secs(1))
                 .expect("wait"));
             let _ = inbox.drain().expect("drain");
+            if predictor.period().is_some() {
+                break;
+            }
             std::thread::sleep(Duration::from_millis(5));
         }
-        assert!(predictor.period().is_some());
+        assert!(
+            predictor.period().is_some(),
+            "no steady period in 300 messages"
+        );
         let started = Instant::now();
         assert!(!inbox
             .wait_expected(&waitset, &mut predictor, spin, Duration::from_millis(30))
