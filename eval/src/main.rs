@@ -102,6 +102,11 @@ struct Cli {
     /// whitespace-separated string, after the ones eval sets.
     #[arg(long, allow_hyphen_values = true)]
     actuator_args: Option<String>,
+    /// Record every free-drive session (not the braking scenarios) as on-policy training data
+    /// into this dataset directory, one drive per session: the pilot's frames labelled with the
+    /// expert's command (DAgger). Use other seeds than the evaluation's.
+    #[arg(long)]
+    record: Option<PathBuf>,
     /// Output directory (default: target/eval/<UTC time>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -164,6 +169,7 @@ struct Runner {
     brake_args: Option<String>,
     actuator_args: Option<String>,
     brake_model: PathBuf,
+    record: Option<PathBuf>,
     clock: ClockArg,
     lockstep_deadline_ms: u64,
     timeout: Duration,
@@ -196,6 +202,9 @@ impl Runner {
         );
         if let Some(v) = s.world_speed_limit_mps {
             fsargs.push_str(&format!(" --speed-limit {v}"));
+        }
+        if let Some(dir) = self.record.as_ref().filter(|_| s.scenario == "free") {
+            fsargs.push_str(&format!(" --record {}", dir.display()));
         }
         if self.clock == ClockArg::Lockstep {
             // Models that are still loading must not let the world run away either.
@@ -410,6 +419,14 @@ fn run(cli: &Cli) -> Result<bool> {
         bins: bin_dir(cli)?,
         brake_args: cli.brake_args.clone(),
         actuator_args: cli.actuator_args.clone(),
+        record: match &cli.record {
+            Some(d) => {
+                std::fs::create_dir_all(d)
+                    .with_context(|| format!("cannot create the recording {}", d.display()))?;
+                Some(absolute(d)?)
+            }
+            None => None,
+        },
         brake_model,
         clock: cli.clock,
         lockstep_deadline_ms: cli.lockstep_deadline_ms,

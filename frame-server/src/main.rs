@@ -137,6 +137,15 @@ struct Cli {
     /// takeover, lead vehicle gap, interventions); `eval` plots it.
     #[arg(long)]
     trace: Option<PathBuf>,
+    /// Simulator: record the pilot's own drive into this dataset directory (created, or
+    /// appended to as one more drive): the frames it saw while it drove, labelled with the
+    /// expert's command for each state (on-policy / DAgger training data; takeovers are left
+    /// out). Same layout as `sim collect`, so `sim balance`/`mirror` and training read it.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Simulator: record every N-th tick (3 at 30 fps gives the datasets' 10 fps).
+    #[arg(long, default_value_t = 3, value_parser = clap::value_parser!(u64).range(1..))]
+    record_every: u64,
     /// Write a PNG strip of the drive here at exit (a few frames side by side).
     #[arg(long)]
     strip: Option<PathBuf>,
@@ -208,6 +217,13 @@ fn build_source(cli: &Cli, node: &schemas::IpcNode) -> Result<Box<dyn Source>> {
                 warmup: Duration::from_secs_f64(cli.warmup_s.clamp(0.0, 3600.0)),
                 key_deadline: Duration::from_millis(cli.key_deadline_ms),
                 trace: cli.trace.clone(),
+                record: cli
+                    .record
+                    .clone()
+                    .map(|dir| frame_server::simsource::RecordOptions {
+                        dir,
+                        every: cli.record_every,
+                    }),
             };
             Box::new(
                 SimSource::new(node, spec_of(cli)?, opts).context("cannot start the simulator")?,

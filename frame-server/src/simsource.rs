@@ -45,6 +45,28 @@ pub struct SimOptions {
     pub key_deadline: Duration,
     /// Write one CSV row per world tick here (offset, speed, keys, lead vehicle, ...).
     pub trace: Option<PathBuf>,
+    /// Record the pilot's own drive as a dataset (on-policy / DAgger data).
+    pub record: Option<RecordOptions>,
+}
+
+/// On-policy recording: the frames the pilot sees while it drives, labelled with the clean
+/// expert's command for the state the pilot put the car in (DAgger). Off-policy data only shows
+/// the expert's states; the pilot's mistakes (late into a corner) lead to states it never saw.
+#[derive(Debug, Clone)]
+pub struct RecordOptions {
+    /// A dataset directory (created, or appended to: one drive per session).
+    pub dir: PathBuf,
+    /// Record every N-th world tick (3 at 30 fps = the datasets' 10 fps).
+    pub every: u64,
+}
+
+/// The open recording of one session.
+struct Recorder {
+    writer: sim::dataset::DatasetWriter,
+    drive: u32,
+    every: u64,
+    condition: sim::Condition,
+    seed: u64,
 }
 
 /// A brake event (a run of ticks with space held) was needed when, during it, a vehicle ahead
@@ -135,6 +157,10 @@ pub struct SimSource {
     /// During the lockstep warm-up the world stands still: its frame is rendered once and
     /// republished, so the drive after warm-up does not depend on how long the models took.
     still_frame: Vec<u8>,
+    recorder: Option<Recorder>,
+    recorded_frames: u64,
+    /// Why recording stopped early (a write failed), for the summary.
+    record_error: Option<String>,
 }
 
 fn sim_err(e: impl std::fmt::Display) -> SourceError {
@@ -170,6 +196,37 @@ impl SimSource {
         if let Some(v) = opts.speed_limit_mps {
             cfg.speed_limit_mps = v;
         }
+        let recorder = match &opts.record {
+            Some(r) => {
+                let mut writer =
+                    sim::dataset::DatasetWriter::open(&r.dir, &cfg.camera).map_err(|e| {
+                        SourceError::Sim(format!(
+                            "cannot open the recording {}: {e}",
+                            r.dir.display()
+                        ))
+                    })?;
+                let drive = writer.begin_drive(sim::dataset::DriveInfo {
+                    id: 0,
+                    condition: condition.to_string(),
+                    seed: opts.seed,
+                    scenario: opts.scenario.clone(),
+                    traffic: opts.traffic,
+                    expert_noise: 0.0,
+                    derived: Some(
+                        "on-policy: driven by the pilot, labelled by the expert (DAgger)".into(),
+                    ),
+                });
+                tracing::info!(dir = %r.dir.display(), drive, every = r.every, "recording the pilot's drive");
+                Some(Recorder {
+                    writer,
+                    drive,
+                    every: r.every.max(1),
+                    condition,
+                    seed: opts.seed,
+                })
+            }
+            None => None,
+        };
         let world = sim::World::new(cfg).map_err(sim_err)?;
         let trace = match &opts.trace {
             Some(path) => {
@@ -207,7 +264,50 @@ impl SimSource {
             trace,
             last_seq: 0,
             still_frame: Vec::new(),
+            recorded_frames: 0,
+            record_error: None,
+            recorder,
         })
+    }
+
+    /// Records the frame just rendered when the pilot drives and the tick is on the grid; a
+    /// failed write stops the recording (the rows written so far stay valid) but not the drive.
+    fn record(&mut self, pixels: &[u8]) {
+        let Some(rec) = self.recorder.as_mut() else {
+            return;
+        };
+        if !self.warmed_up || self.world.in_takeover() || !self.ticks.is_multiple_of(rec.every) {
+            return;
+        }
+        let gt = self.world.ground_truth();
+        let (row, boxes) = sim::dataset::row_from_truth(&gt, rec.drive, rec.condition, rec.seed);
+        match rec.writer.write_frame(pixels, row, boxes) {
+            Ok(_) => self.recorded_frames += 1,
+            Err(e) => {
+                tracing::error!(
+                    "recording stopped after {} frames: {e}",
+                    self.recorded_frames
+                );
+                self.record_error = Some(e.to_string());
+                self.finish_recording();
+            }
+        }
+    }
+
+    /// Writes the recording's index files (dataset.json, detections.json).
+    fn finish_recording(&mut self) {
+        if let Some(rec) = self.recorder.take() {
+            let dir = rec.writer.dir().to_path_buf();
+            match rec.writer.finish() {
+                Ok(total) => tracing::info!(
+                    dir = %dir.display(),
+                    recorded = self.recorded_frames,
+                    total,
+                    "recording closed"
+                ),
+                Err(e) => tracing::error!("cannot close the recording {}: {e}", dir.display()),
+            }
+        }
     }
 
     fn dt(&self) -> f64 {
@@ -352,6 +452,7 @@ impl SimSource {
 impl Drop for SimSource {
     fn drop(&mut self) {
         self.flush_trace();
+        self.finish_recording();
     }
 }
 
@@ -409,6 +510,7 @@ impl Source for SimSource {
         if !self.warmed_up {
             self.still_frame = pixels.to_vec();
         }
+        self.record(pixels);
     }
 
     fn published(&mut self, seq: u64) -> Result<(), SourceError> {
@@ -482,6 +584,8 @@ impl Source for SimSource {
             "lockstep_timeouts": self.lockstep_timeouts,
             "warmup_frames": self.warmup_frames,
             "stale_key_ticks": self.stale_keys,
+            "recorded_frames": self.opts.record.as_ref().map(|_| self.recorded_frames),
+            "record_error": self.record_error,
         })
     }
 

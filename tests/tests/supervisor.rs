@@ -218,22 +218,19 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
     let run = scratch.path("run");
     let steer = model("pilotnet_modified.onnx");
     let brake = model("detector.onnx");
-    let drive = |run: &Path, label: &str| {
-        spawn_as(
-            &scratch,
-            label,
-            "supervisor",
-            &[
-                "--duration",
-                "5",
-                "--run-dir",
-                run.to_str().expect("utf-8"),
-                "--steer-model",
-                steer.to_str().expect("utf-8"),
-                "--brake-model",
-                brake.to_str().expect("utf-8"),
-            ],
-        )
+    let drive = |run: &Path, label: &str, extra: &[&str]| {
+        let mut args = vec![
+            "--duration",
+            "5",
+            "--run-dir",
+            run.to_str().expect("utf-8"),
+            "--steer-model",
+            steer.to_str().expect("utf-8"),
+            "--brake-model",
+            brake.to_str().expect("utf-8"),
+        ];
+        args.extend_from_slice(extra);
+        spawn_as(&scratch, label, "supervisor", &args)
     };
     // The defaults: --source sim (lockstep) and --output sim; only the length is shortened.
     let mut sup = spawn(
@@ -288,8 +285,12 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
     assert!(out.contains("autonomy"), "the printed summary: {out}");
     // Lockstep is deterministic: the same seed drives the same way, however long the models
     // took to load.
+    // The second run also records the pilot's drive (on-policy data): recording must not change
+    // the drive, and the dataset must hold the frames at 10 fps with the expert's labels.
     let run2 = scratch.path("run2");
-    let mut again = drive(&run2, "supervisor-2");
+    let rec = scratch.path("recorded");
+    let rec_arg = format!("--record {}", rec.display());
+    let mut again = drive(&run2, "supervisor-2", &["--frame-server-args", &rec_arg]);
     let status = again
         .wait_exit(Duration::from_secs(150))
         .expect("second run finishes");
@@ -309,6 +310,49 @@ fn drives_the_simulator_in_lockstep_with_the_shipped_models() {
         "the same frames twice (strip.png differs between {} and {})",
         run.display(),
         run2.display()
+    );
+    let labels = std::fs::read_to_string(rec.join("labels.csv")).expect("recorded labels.csv");
+    let header: Vec<&str> = labels.lines().next().expect("header").split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+    };
+    let (tick, expert, frame) = (col("tick"), col("expert_steering"), col("frame"));
+    let rows: Vec<Vec<&str>> = labels
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').collect())
+        .collect();
+    // 150 ticks at 30 fps, every 3rd recorded (the warm-up's still frame is not).
+    assert!(
+        (48..=51).contains(&rows.len()),
+        "{} rows recorded:\n{labels}",
+        rows.len()
+    );
+    for r in &rows {
+        let t: u64 = r[tick].parse().expect("tick");
+        assert_eq!(t % 3, 0, "every 3rd tick: {r:?}");
+        let e: f32 = r[expert].parse().expect("expert_steering");
+        assert!(e.is_finite() && e.abs() <= 1.0, "{r:?}");
+        assert!(rec.join(r[frame]).is_file(), "frame file of {r:?}");
+    }
+    let meta: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(rec.join("dataset.json")).expect("recorded dataset.json"),
+    )
+    .expect("json");
+    assert_eq!(meta["frames"].as_u64(), Some(rows.len() as u64), "{meta}");
+    assert_eq!(meta["width"], 160, "{meta}");
+    assert!(
+        meta["drives"][0]["derived"]
+            .as_str()
+            .is_some_and(|d| d.contains("on-policy")),
+        "{meta}"
+    );
+    assert_eq!(
+        fs2["source_summary"]["recorded_frames"].as_u64(),
+        Some(rows.len() as u64)
     );
     report(
         &scratch,

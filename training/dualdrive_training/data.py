@@ -201,6 +201,40 @@ def load_dataset(root: str | os.PathLike, *, width: int = 160, height: int = 120
     )
 
 
+def with_training_only(base: SteeringDataset, extras: list[SteeringDataset]
+                       ) -> tuple[SteeringDataset, np.ndarray]:
+    """``base`` followed by the frames of ``extras``, and the indices of those extra frames.
+
+    The extra frames are meant for the training set only (on-policy / DAgger recordings): the
+    test and validation splits stay ``base``'s, so test numbers stay comparable between runs
+    with and without them. Drive ids get the extra dataset's position as a prefix (``x1:7``)
+    so they never merge with ``base``'s drives. ``labels_sha256`` becomes the sha256 of all the
+    datasets' label hashes in order (``base``'s alone when there are no extras)."""
+    if not extras:
+        return base, np.zeros(0, dtype=np.int64)
+    for e in extras:
+        if e.images.shape[1:] != base.images.shape[1:]:
+            raise DatasetError(e.root, "frame size differs from the main dataset",
+                               field="frames", expected=tuple(base.images.shape[1:]),
+                               found=tuple(e.images.shape[1:]))
+    drives = [base.drives.astype(str)] + [
+        np.array([f"x{i + 1}:{d}" for d in e.drives]) for i, e in enumerate(extras)]
+    sha = hashlib.sha256("\n".join([base.labels_sha256] + [e.labels_sha256 for e in extras])
+                         .encode()).hexdigest()
+    combined = SteeringDataset(
+        root=base.root,
+        frames=base.frames + [f for e in extras for f in e.frames],
+        drives=np.concatenate(drives),
+        conditions=np.concatenate([base.conditions] + [e.conditions for e in extras]),
+        steering=torch.cat([base.steering] + [e.steering for e in extras]),
+        images=torch.cat([base.images] + [e.images for e in extras]),
+        ticks=np.concatenate([base.ticks] + [e.ticks for e in extras]),
+        labels_sha256=sha,
+        extra={**base.extra, "training_only": [str(e.root) for e in extras]},
+    )
+    return combined, np.arange(len(base), len(combined), dtype=np.int64)
+
+
 def _num(v, default: float) -> float:
     try:
         return float(v)

@@ -36,6 +36,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, type=Path,
                    help="dataset directory (labels.csv + frames/, docs/interfaces.md); "
                         "balanced/mirrored with `sim balance` / `sim mirror` or not")
+    p.add_argument("--extra-train", type=Path, action="append", default=[], metavar="DIR",
+                   help="another dataset whose frames only join the training set (repeatable), "
+                        "e.g. on-policy recordings (`eval --record`, DAgger); the validation and "
+                        "test splits stay --data's held-out drives")
     p.add_argument("--model", required=True, choices=sorted(STEERING_MODELS))
     p.add_argument("--target", default="auto", choices=["auto", "steering", "expert_steering"],
                    help="label column; auto = expert_steering when labels.csv has it (the clean "
@@ -128,6 +132,14 @@ def train(args: argparse.Namespace) -> dict:
                         target=target)
     tr, va, te = D.split_by_drive(ds.drives, ds.conditions, test_fraction=args.test_fraction,
                                   val_fraction=args.val_fraction, seed=args.seed, ticks=ds.ticks)
+    if args.extra_train:
+        extras = [D.load_dataset(p, cache_dir=args.cache_dir or out / "cache",
+                                 show_progress=not args.no_progress, target=target)
+                  for p in args.extra_train]
+        ds, extra_idx = D.with_training_only(ds, extras)
+        tr = np.concatenate([tr, extra_idx])
+        log.info("--extra-train: %d frames from %s join the training set", len(extra_idx),
+                 ", ".join(str(p) for p in args.extra_train))
     log.info("%d frames, %d drives: train %d, val %d, test %d frames", len(ds),
              len(set(ds.drives.tolist())), len(tr), len(va), len(te))
     if len(tr) == 0:
@@ -225,6 +237,7 @@ def train(args: argparse.Namespace) -> dict:
     result = {
         "model": args.model, "parameters": count_parameters(model),
         "dataset": str(args.data), "dataset_sha256": ds.labels_sha256, "target": target,
+        "extra_train": [str(p) for p in args.extra_train],
         "frames": {"train": len(tr), "val": len(va), "test": len(te)},
         "drives": {"train": len(set(ds.drives[tr].tolist())),
                    "val": len(set(ds.drives[va].tolist())),

@@ -120,3 +120,29 @@ def test_detection_targets_and_augmentation(tiny_dataset):
     assert x2.shape == (32, 1, 120, 160)
     for t in tg2:
         assert (t["boxes"] >= 0).all() and (t["boxes"] <= 1).all()
+
+
+def test_training_only_frames_are_appended_with_their_own_drive_ids(tiny_dataset, tmp_path):
+    from dualdrive_training.synthetic import make_tiny_dataset
+
+    base = D.load_dataset(tiny_dataset, show_progress=False)
+    other = D.load_dataset(make_tiny_dataset(tmp_path / "other", drives_per_condition=1,
+                                             frames_per_drive=4, seed=5), show_progress=False)
+    both, idx = D.with_training_only(base, [other])
+    assert len(both) == len(base) + len(other)
+    assert idx.tolist() == list(range(len(base), len(both)))
+    assert torch.equal(both.images[idx], other.images)
+    assert torch.equal(both.steering[idx], other.steering)
+    # the extra drives never merge with the base's drives of the same id
+    assert set(both.drives[idx]).isdisjoint(set(both.drives[: len(base)]))
+    assert all(d.startswith("x1:") for d in both.drives[idx])
+    assert both.labels_sha256 not in (base.labels_sha256, other.labels_sha256)
+    same, none = D.with_training_only(base, [])
+    assert same is base and len(none) == 0
+    small = D.SteeringDataset(root=tmp_path / "small", frames=["a"], drives=np.array(["0"]),
+                              conditions=np.array(["city/day/sunny"]),
+                              steering=torch.zeros(1), images=torch.zeros(1, 1, 60, 80,
+                                                                           dtype=torch.uint8),
+                              ticks=np.zeros(1), labels_sha256="0")
+    with pytest.raises(DatasetError, match="frame size differs"):
+        D.with_training_only(base, [small])

@@ -70,6 +70,26 @@ def test_train_steering_few_steps_export_and_resume(tiny_dataset, tmp_path, mode
     assert len((out / "log.csv").read_text().splitlines()) == 4
 
 
+def test_extra_training_data_joins_only_the_training_set(tiny_dataset, tmp_path):
+    from dualdrive_training.synthetic import make_tiny_dataset
+
+    extra = make_tiny_dataset(tmp_path / "onpolicy", drives_per_condition=1, frames_per_drive=5,
+                              seed=7)
+    common = ["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--epochs", "1",
+              "--batch-size", "32", "--max-steps-per-epoch", "1", "--no-progress"]
+    assert train_steering.main(common + ["--out", str(tmp_path / "plain")]) == 0
+    assert train_steering.main(common + ["--out", str(tmp_path / "more"),
+                                         "--extra-train", str(extra)]) == 0
+    plain = json.loads((tmp_path / "plain" / "metrics.json").read_text())
+    more = json.loads((tmp_path / "more" / "metrics.json").read_text())
+    n_extra = len((extra / "labels.csv").read_text().splitlines()) - 1
+    assert more["frames"]["train"] == plain["frames"]["train"] + n_extra
+    assert more["frames"]["val"] == plain["frames"]["val"]
+    assert more["frames"]["test"] == plain["frames"]["test"]
+    assert more["extra_train"] == [str(extra)]
+    assert more["dataset_sha256"] != plain["dataset_sha256"]
+
+
 def test_resume_without_checkpoint_is_a_clear_error(tiny_dataset, tmp_path, capsys):
     rc = train_steering.main(["--data", str(tiny_dataset), "--model", "pilotnet", "--out",
                               str(tmp_path / "nothing"), "--resume", "--no-progress"])
