@@ -14,6 +14,8 @@ use inference::{Expect, ExpectedOutput, ImageView, Model, ModelFile, Optimisatio
 use serde_json::Value;
 use tract_onnx::prelude::Framework;
 
+mod profile;
+
 /// Reproduces the paper's Table III for dualdrive's three models and puts the paper's numbers
 /// next to ours.
 ///
@@ -29,7 +31,8 @@ use tract_onnx::prelude::Framework;
 /// Build first: `cargo build --release -p bench -p steer-proc -p brake-proc -p frame-server
 /// -p actuator -p system-tests`. Where tract's time goes per operator:
 /// `target/release/examples/profile MODEL.onnx [runs] [plain|nhwc]` (`cargo build --release -p
-/// bench --examples`).
+/// bench --examples`), or `target/release/bench --profile` for the per-node tract vs onnxruntime
+/// profile and the layout / NNEF / f16 / int8 options (writes tract-profile.md in --out).
 #[derive(Debug, Parser)]
 #[command(version, about, long_about)]
 struct Cli {
@@ -77,6 +80,14 @@ struct Cli {
     /// Seconds of ipc-bench's end-to-end measurement.
     #[arg(long, default_value_t = 20.0)]
     e2e_seconds: f64,
+    /// Instead of Table III: per-node profile of tract's plans next to onnxruntime's profiler,
+    /// and the options (layout, NNEF, f16, int8) timed against onnxruntime; writes
+    /// tract-profile.md in --out (see bench/src/profile.rs).
+    #[arg(long)]
+    profile: bool,
+    /// Profiled runs per plan for --profile (after the warm-up).
+    #[arg(long, default_value_t = 200, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+    profile_runs: u64,
 }
 
 /// The paper's Table III row for a model (Keras on an i7-12700H).
@@ -220,7 +231,7 @@ fn parameter_count(path: &Path) -> Result<(u64, usize)> {
 }
 
 /// Loads the model as its process does: steering models with steer-proc's default plan (plain),
-/// the detector with brake-proc's (auto: plain vs conv_nhwc, the faster kept) and brake-proc's
+/// the detector with brake-proc's (plain) and brake-proc's
 /// output expectations (anchor count from the metadata).
 fn load(spec: &Spec) -> Result<Model> {
     match spec.kind {
@@ -248,7 +259,7 @@ fn load(spec: &Spec) -> Result<Model> {
                     },
                 ],
             };
-            file.into_model(&expect, Optimisation::Auto)
+            file.into_model(&expect, Optimisation::Plain)
                 .with_context(|| format!("cannot load {}", spec.path.display()))
         }
     }
@@ -538,6 +549,9 @@ fn run_ipc_bench(cli: &Cli, out: &Path) -> Result<Value> {
 fn main() -> Result<()> {
     let cli = Cli::parse();
     logging::init("warn", false);
+    if cli.profile {
+        return profile::run(&cli);
+    }
     let warmup = cli.warmup.unwrap_or((cli.iterations / 10).max(10));
     let out = resolve_out(&cli.out);
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;

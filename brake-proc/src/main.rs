@@ -48,8 +48,10 @@ struct Args {
     model: PathBuf,
 
     /// How tract optimises the plan: plain, nhwc (channels-last convolutions, checked against
-    /// plain at start) or auto (build both, check they agree, keep the faster).
-    #[arg(long, value_enum, default_value_t = Plan::Auto)]
+    /// plain at start) or auto (build both, check they agree, keep the faster in a short race
+    /// at start). Plain by default: measured 17-28% faster than nhwc for the shipped detector
+    /// (docs/bench/tract-profile.md), and a start-up race on a busy machine can pick wrong.
+    #[arg(long, value_enum, default_value_t = Plan::Plain)]
     plan: Plan,
 
     /// Braking rule: paper (a confident in-lane vehicle means "too close": brake 1) or geometric
