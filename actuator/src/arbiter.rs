@@ -217,6 +217,8 @@ struct SteerCarry {
     residual: f32,
     /// The step (steering command's frame) `demand`/`emitted` belong to.
     seq: Option<u64>,
+    /// That frame's world time, when known.
+    world_ns: Option<u64>,
     demand: f32,
     emitted: f32,
 }
@@ -478,13 +480,22 @@ impl Arbiter {
         if !self.cfg.steer_carry {
             return demand;
         }
+        let world = self.world_time_of(seq);
         let c = &mut self.carry;
         let quantum = (self.cfg.min_pulse_ns as f64 / self.cfg.control_period_ns as f64) as f32;
         if seq != c.seq {
-            // A new step: what the previous one demanded but did not emit carries over.
-            c.residual = ((c.residual + c.demand - c.emitted) * (1.0 - CARRY_LEAK))
-                .clamp(-2.0 * quantum, 2.0 * quantum);
+            if world.is_some() && world == c.world_ns {
+                // A new frame of the same instant (a lockstep world republishing its still frame
+                // while the models load): no time passed, nothing was steered, so nothing
+                // carries - otherwise the drive would depend on how many copies were answered.
+                c.residual = 0.0;
+            } else {
+                // A new step: what the previous one demanded but did not emit carries over.
+                c.residual = ((c.residual + c.demand - c.emitted) * (1.0 - CARRY_LEAK))
+                    .clamp(-2.0 * quantum, 2.0 * quantum);
+            }
             c.seq = seq;
+            c.world_ns = world;
         }
         let want = demand + c.residual;
         let emitted = if want.abs() < quantum {
@@ -497,20 +508,24 @@ impl Arbiter {
         emitted
     }
 
+    /// World time of frame `seq` (see [`Arbiter::on_frame_time`]), when still remembered.
+    fn world_time_of(&self, seq: Option<u64>) -> Option<u64> {
+        let q = seq?;
+        self.frame_times
+            .iter()
+            .rev()
+            .find(|(fs, _)| *fs == q)
+            .map(|(_, t)| *t)
+    }
+
     /// `angle` plus the lead term, the rate measured between steering commands' frames.
     fn led_angle(&mut self, angle: f32, seq: Option<u64>) -> f32 {
         if self.cfg.steer_lead_ns == 0 {
             return angle;
         }
+        let world = self.world_time_of(seq);
         let l = &mut self.lead;
         if seq != l.seq {
-            let world = seq.and_then(|q| {
-                self.frame_times
-                    .iter()
-                    .rev()
-                    .find(|(fs, _)| *fs == q)
-                    .map(|(_, t)| *t)
-            });
             let rate = match (world, l.world_ns) {
                 // Consecutive commands no further apart than a few frames: a rate; otherwise
                 // (start, a restart, a long gap) none.
@@ -760,6 +775,39 @@ mod tests {
             large.iter().all(|d| (d + 0.4 * gain).abs() < 1e-6),
             "{large:?}"
         );
+    }
+
+    #[test]
+    fn repeated_frames_of_one_instant_do_not_charge_the_carry() {
+        // A lockstep world shows its first frame again and again until the models are up; the
+        // steering after it must not depend on how many copies were answered in normal mode.
+        let frame_ns = 33_333_333;
+        let run = |copies: u64| {
+            let mut a = Arbiter::new(ArbiterConfig::default(), 0);
+            let mut seq = 0;
+            let mut wall = MS;
+            let mut duty = Vec::new();
+            for i in 0..copies + 20 {
+                seq += 1;
+                wall += 5 * MS;
+                let world = i.saturating_sub(copies - 1) * frame_ns;
+                a.on_frame(seq, 0.0, wall);
+                a.on_frame_time(seq, world);
+                a.on_steer(steer(seq, 0.012), wall);
+                a.on_brake(brake(seq, 0.0), wall);
+                a.update(wall);
+                let d = a.decide(wall);
+                if i + 1 >= copies {
+                    duty.push(d.duty[D]);
+                }
+            }
+            duty
+        };
+        let once = run(1);
+        assert!(once.iter().any(|d| *d > 0.0), "the carry steers: {once:?}");
+        for copies in [2, 3, 7] {
+            assert_eq!(run(copies), once, "{copies} copies of the first frame");
+        }
     }
 
     #[test]

@@ -155,7 +155,13 @@ impl Tracker {
                 self.samples.clear();
             }
         }
-        if self.samples.len() == MAX_SAMPLES {
+        if self.samples.last().is_some_and(|s| s.0 == time_s) {
+            // The same instant again (a lockstep world republishing its still frame while the
+            // models load): no new information, so it replaces the sample instead of weighing
+            // the fit by how many copies arrived - which would make a drive depend on start-up
+            // timing.
+            self.samples.pop();
+        } else if self.samples.len() == MAX_SAMPLES {
             self.samples.remove(0);
         }
         self.samples.push((time_s, d));
@@ -305,5 +311,29 @@ mod tests {
             t.update(i as f64 * 0.1, Some(12.0));
         }
         assert!(t.update(1.0, None).distance_m.is_nan());
+    }
+
+    #[test]
+    fn repeated_frames_of_one_instant_count_once() {
+        // However many copies of the t = 0 frame came in, the track afterwards is the same.
+        let run = |copies: usize| {
+            let mut t = Tracker::new(TrackConfig::default());
+            for _ in 0..copies {
+                t.update(0.0, Some(30.0));
+            }
+            let mut last = TrackState::NONE;
+            for i in 1..=12 {
+                // Closing at 15 m/s with the estimate's jitter (exactly linear samples would
+                // fit the same line however the first one is weighted).
+                let jitter = if i % 2 == 0 { 0.3 } else { -0.3 };
+                last = t.update(i as f64 / 30.0, Some(30.0 - 0.5 * i as f32 + jitter));
+            }
+            (last.distance_m, last.ttc_s)
+        };
+        let once = run(1);
+        assert!(once.1.is_finite(), "a closing track: {once:?}");
+        for copies in [2, 5, 8, 40] {
+            assert_eq!(run(copies), once, "{copies} copies of the first frame");
+        }
     }
 }
