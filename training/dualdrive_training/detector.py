@@ -207,10 +207,15 @@ def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def ssd_loss(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, targets: list[dict],
-             anchors: torch.Tensor, *, iou_threshold: float = 0.5, neg_ratio: int = 3
-             ) -> tuple[torch.Tensor, torch.Tensor]:
+             anchors: torch.Tensor, *, iou_threshold: float = 0.5, neg_ratio: int = 3,
+             neg_iou_threshold: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """torchvision-SSD loss: IoU matching (+ best anchor per box), smooth-L1 on matched anchors,
     cross-entropy with 3:1 hard-negative mining; both normalised by the number of positives.
+
+    ``neg_iou_threshold`` (RetinaNet's ignore zone): anchors whose best IoU with a box lies in
+    [neg_iou_threshold, iou_threshold) are neither positive nor negative. Without it the hardest
+    negatives that mining picks are the near-copies of a positive one cell away, which look like the
+    vehicle and pull its score down.
 
     ``targets[i]``: {"boxes": [n, 4] xyxy normalised, "labels": [n] int64 (1..C-1)}.
     """
@@ -218,12 +223,15 @@ def ssd_loss(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, targets: list[dic
     b, a, _ = cls_logits.shape
     labels = torch.zeros(b, a, dtype=torch.long)
     reg_t = torch.zeros(b, a, 4)
+    ignored = torch.zeros(b, a, dtype=torch.bool)
     for i, t in enumerate(targets):
         boxes = t["boxes"]
         if len(boxes) == 0:
             continue
         iou = box_iou(boxes, anchors_xyxy)                    # [n, A]
         best_iou, best_gt = iou.max(dim=0)
+        if neg_iou_threshold is not None:
+            ignored[i] = (best_iou >= neg_iou_threshold) & (best_iou < iou_threshold)
         best_anchor = iou.argmax(dim=1)
         best_gt[best_anchor] = torch.arange(len(boxes))
         best_iou[best_anchor] = 1.0
@@ -231,16 +239,17 @@ def ssd_loss(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, targets: list[dic
         labels[i, pos] = t["labels"][best_gt[pos]]
         reg_t[i, pos] = encode(boxes[best_gt[pos]], anchors[pos])
     pos = labels > 0
+    ignored &= ~pos
     n_pos = pos.sum().clamp(min=1).float()
     box_loss = F.smooth_l1_loss(bbox_reg[pos], reg_t[pos], reduction="sum", beta=1.0) / n_pos
     ce = F.cross_entropy(cls_logits.reshape(-1, cls_logits.shape[-1]), labels.reshape(-1),
                          reduction="none").view(b, a)
     neg_ce = ce.detach().clone()
-    neg_ce[pos] = -float("inf")
+    neg_ce[pos | ignored] = -float("inf")
     k = (pos.sum(dim=1, keepdim=True) * neg_ratio).clamp(min=neg_ratio)  # images w/o boxes too
     order = neg_ce.sort(dim=1, descending=True)[1]
     rank = order.sort(dim=1)[1]
-    hard_neg = rank < k
+    hard_neg = (rank < k) & ~ignored
     cls_loss = (ce[pos].sum() + ce[hard_neg & ~pos].sum()) / n_pos
     return cls_loss, box_loss
 
@@ -289,15 +298,35 @@ def average_precision(scores: list[float], tp: list[bool], n_gt: int) -> float:
     return float(((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]).sum())
 
 
+# brake-proc's default ego-lane region (normalised image coordinates; brake-proc --lane-*).
+LANE_REGION_TOP_Y, LANE_REGION_TOP_X = 0.45, (0.45, 0.55)
+LANE_REGION_BOTTOM_Y, LANE_REGION_BOTTOM_X = 1.0, (0.1, 0.9)
+
+
+def in_lane_region(boxes_xyxy: torch.Tensor) -> torch.Tensor:
+    """Whether each box's bottom centre lies in brake-proc's default lane trapezoid."""
+    x = (boxes_xyxy[:, 0] + boxes_xyxy[:, 2]) / 2
+    y = boxes_xyxy[:, 3]
+    f = ((y - LANE_REGION_TOP_Y) / (LANE_REGION_BOTTOM_Y - LANE_REGION_TOP_Y)).clamp(0, 1)
+    left = LANE_REGION_TOP_X[0] + (LANE_REGION_BOTTOM_X[0] - LANE_REGION_TOP_X[0]) * f
+    right = LANE_REGION_TOP_X[1] + (LANE_REGION_BOTTOM_X[1] - LANE_REGION_TOP_X[1]) * f
+    return (y >= LANE_REGION_TOP_Y) & (x >= left) & (x <= right)
+
+
 def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0.5,
-                        score_thr: float = 0.5, near_m: float = 40.0) -> dict:
+                        score_thr: float = 0.5, near_m: float = 40.0,
+                        conditions: list[str] | None = None) -> dict:
     """mAP@0.5 per class, and class-agnostic recall/precision for in-lane vehicles within
     ``near_m`` at ``score_thr``.
 
     gts[i]: {"boxes", "labels", "in_lane" (bool tensor), "distance" (float tensor)}.
-    Precision "there": TP = a detection (score >= thr) matched (IoU >= thr) to an in-lane GT within
-    near_m; FP = a detection matched to no GT at all; detections matched to other vehicles are not
-    counted (they are correct, but outside the region of interest).
+    Precision: TP = a detection (score >= thr) matched (IoU >= thr) to an in-lane GT within
+    near_m; FP = a detection matched to no GT at all, anywhere in the image; detections matched to
+    other vehicles are not counted (they are correct, but outside the region of interest).
+    Precision "there" (``_precision_there``) counts only the unmatched detections in the region:
+    those overlapping (IoU >= 0.1) an in-lane GT within near_m, or whose bottom centre lies in
+    brake-proc's lane region - the false alarms that braking would see. The first mixes a
+    region's hits with the whole image's misses (mostly loose boxes of vehicles in other lanes).
     """
     ap = {}
     for c in range(1, len(CLASSES)):
@@ -324,11 +353,12 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
         ap[CLASSES[c]] = average_precision(scores, tps, n_gt)
     valid = [v for v in ap.values() if not math.isnan(v)]
     # in-lane within near_m, class-agnostic
-    tp_n = fn_n = fp_n = 0
+    tp_n = fn_n = fp_n = fp_there = 0
     bin_edges = [0.0, 10.0, 20.0, 30.0, near_m]
     bin_hit = [0] * (len(bin_edges) - 1)
     bin_n = [0] * (len(bin_edges) - 1)
-    for d, g in zip(dets, gts):
+    cond_hit: dict[str, list[int]] = {}
+    for n_img, (d, g) in enumerate(zip(dets, gts)):
         keep = d["scores"] >= score_thr
         db = d["boxes"][keep]
         roi = g["in_lane"] & (g["distance"] <= near_m)
@@ -341,6 +371,10 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
             covered = (iou[roi] >= iou_thr).any(dim=1) if len(db) else torch.zeros(int(roi.sum()), dtype=torch.bool)
             tp_n += int(covered.sum())
             fn_n += int((~covered).sum())
+            if conditions is not None:
+                c = cond_hit.setdefault(conditions[n_img], [0, 0])
+                c[0] += int(covered.sum())
+                c[1] += len(covered)
             # Which distances are missed (far, small boxes or near, truncated ones).
             for dist, hit in zip(g["distance"][roi].tolist(), covered.tolist()):
                 k = next((i for i in range(len(bin_n)) if dist < bin_edges[i + 1]),
@@ -352,16 +386,30 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
                                 (torch.zeros(len(db)), torch.zeros(len(db), dtype=torch.long)))
             matched = best_iou >= iou_thr
             fp_n += int((~matched).sum())
+            # "there": an unmatched box that overlaps a region-of-interest vehicle (a bad box of
+            # the right vehicle) or stands where the run-time lane region would take it.
+            if len(g["boxes"]) and roi.any():
+                near_roi = (iou[roi] >= 0.1).any(dim=0)
+            else:
+                near_roi = torch.zeros(len(db), dtype=torch.bool)
+            fp_there += int((~matched & (near_roi | in_lane_region(db))).sum())
     # precision: TP detections counted per covered GT (one per GT), FP = unmatched detections
     recall = tp_n / (tp_n + fn_n) if tp_n + fn_n else float("nan")
     precision = tp_n / (tp_n + fp_n) if tp_n + fp_n else float("nan")
-    return {"mAP@0.5": sum(valid) / len(valid) if valid else float("nan"),
+    precision_there = tp_n / (tp_n + fp_there) if tp_n + fp_there else float("nan")
+    out = {"mAP@0.5": sum(valid) / len(valid) if valid else float("nan"),
             "AP@0.5": ap,
             f"in_lane_{int(near_m)}m_recall": recall,
             f"in_lane_{int(near_m)}m_precision": precision,
+            f"in_lane_{int(near_m)}m_precision_there": precision_there,
             f"in_lane_{int(near_m)}m_gt": tp_n + fn_n,
             f"in_lane_{int(near_m)}m_recall_by_distance": {
                 f"{bin_edges[i]:.0f}-{bin_edges[i + 1]:.0f}m":
                     (bin_hit[i] / bin_n[i] if bin_n[i] else float("nan"))
                 for i in range(len(bin_n))},
             "score_threshold": score_thr}
+    if conditions is not None:
+        out[f"in_lane_{int(near_m)}m_recall_by_condition"] = {
+            c: {"recall": h / n if n else float("nan"), "n": n}
+            for c, (h, n) in sorted(cond_hit.items())}
+    return out

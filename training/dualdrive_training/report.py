@@ -56,12 +56,22 @@ def detector_table(m: dict) -> str:
         lines.append(f"| AP@0.5 {k} | {v if v is None else round(v, 4)} |")
     lines.append(f"| in-lane vehicles <= 40 m (test GT boxes) | {t['in_lane_40m_gt']} |")
     for thr, r in t.get("at_thresholds", {}).items():
-        lines.append(f"| score >= {thr}: in-lane <= 40 m recall / precision | "
-                     f"{r['in_lane_40m_recall']:.3f} / {r['in_lane_40m_precision']:.3f} |")
+        there = r.get("in_lane_40m_precision_there")
+        if there is None:
+            lines.append(f"| score >= {thr}: in-lane <= 40 m recall / precision | "
+                         f"{r['in_lane_40m_recall']:.3f} / {r['in_lane_40m_precision']:.3f} |")
+        else:
+            lines.append(f"| score >= {thr}: in-lane <= 40 m recall / precision there / "
+                         f"precision (whole image's misses) | {r['in_lane_40m_recall']:.3f} / "
+                         f"{there:.3f} / {r['in_lane_40m_precision']:.3f} |")
         by_distance = r.get("in_lane_40m_recall_by_distance")
         if by_distance:
             cells = ", ".join(f"{k} {v:.2f}" for k, v in by_distance.items())
             lines.append(f"| score >= {thr}: recall by distance | {cells} |")
+    by_cond = t.get("in_lane_40m_recall_by_condition")
+    if by_cond:
+        cells = ", ".join(f"{c} {v['recall']:.2f} (n={v['n']})" for c, v in by_cond.items())
+        lines.append(f"| score >= {t.get('score_threshold', 0.5)}: recall by condition | {cells} |")
     return "\n".join(lines)
 
 

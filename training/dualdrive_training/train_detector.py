@@ -57,6 +57,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-every", type=int, default=2, help="compute val mAP every N epochs")
     p.add_argument("--score-threshold", type=float, default=0.5,
                    help="detection threshold for the in-lane recall/precision")
+    p.add_argument("--neg-iou", type=float, default=None,
+                   help="ignore zone: anchors whose best IoU with a box is in [NEG_IOU, 0.5) are "
+                        "neither positive nor negative (RetinaNet uses 0.4); default: no zone, "
+                        "every anchor under 0.5 is a negative (torchvision SSD)")
+    p.add_argument("--oversample-in-lane", type=int, default=1, metavar="N",
+                   help="repeat each training frame with an in-lane vehicle within 40 m N times "
+                        "per epoch (the vehicles braking depends on: mostly seen from behind, "
+                        "without the headlights that make oncoming ones easy)")
     p.add_argument("--init", type=Path, default=None,
                    help="initialise from a checkpoint (ours, or a COCO-pretrained state_dict); "
                         "tensors are matched by name and shape, 3-channel first convs are "
@@ -113,7 +121,8 @@ def to_det_input(x01: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx: np.ndarray,
-             batch: int = 256, score_thr: float = 0.5) -> tuple[float, dict]:
+             batch: int = 256, score_thr: float = 0.5, neg_iou: float | None = None,
+             conditions: np.ndarray | None = None) -> tuple[float, dict]:
     model.eval()
     dets, gts, losses = [], [], []
     for s in range(0, len(idx), batch):
@@ -121,16 +130,30 @@ def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx
         x = to_det_input(images[ii].float() / 255.0)
         cls, reg = model(x)
         tg = [targets[i] for i in ii]
-        lc, lb = ssd_loss(cls, reg, tg, model.anchors)
+        lc, lb = ssd_loss(cls, reg, tg, model.anchors, neg_iou_threshold=neg_iou)
         losses.append(float(lc + lb) * len(ii))
         dets.extend(postprocess(cls, reg, model.anchors, score_thresh=0.05))
         gts.extend(tg)
-    metrics = evaluate_detections(dets, gts, score_thr=score_thr)
+    conds = [str(conditions[i]) for i in idx] if conditions is not None else None
+    metrics = evaluate_detections(dets, gts, score_thr=score_thr, conditions=conds)
     metrics["at_thresholds"] = {
-        f"{t:.1f}": {k: v for k, v in evaluate_detections(dets, gts, score_thr=t).items()
+        f"{t:.1f}": {k: v for k, v in evaluate_detections(dets, gts, score_thr=t,
+                                                          conditions=conds).items()
                      if k.startswith("in_lane")}
-        for t in (0.3, 0.4, 0.5, 0.6, 0.7)}
+        for t in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)}
     return sum(losses) / max(1, len(idx)), metrics
+
+
+def oversample_in_lane(train_idx: np.ndarray, targets: list[dict], repeat: int,
+                       near_m: float = 40.0) -> np.ndarray:
+    """The training indices with every frame that shows an in-lane vehicle within ``near_m``
+    repeated ``repeat`` times (``repeat`` <= 1: unchanged)."""
+    if repeat <= 1:
+        return train_idx
+    near = np.array([bool((targets[i]["in_lane"] & (targets[i]["distance"] <= near_m)).any())
+                     for i in train_idx], dtype=bool)
+    extra = np.repeat(train_idx[near], repeat - 1)
+    return np.sort(np.concatenate([train_idx, extra]))
 
 
 def train(args: argparse.Namespace) -> dict:
@@ -152,6 +175,11 @@ def train(args: argparse.Namespace) -> dict:
     log.info("frames: train %d (%d boxes), val %d, test %d", len(tr), n_boxes, len(va), len(te))
     if len(tr) == 0:
         raise DualdriveError(f"{args.data}: no training frames after the split by drive")
+    tr_epoch = oversample_in_lane(tr, targets, args.oversample_in_lane)
+    if len(tr_epoch) > len(tr):
+        log.info("in-lane vehicles within 40 m: %d frames repeated %dx -> %d samples per epoch",
+                 (len(tr_epoch) - len(tr)) // (args.oversample_in_lane - 1),
+                 args.oversample_in_lane, len(tr_epoch))
 
     model = MobileNetSSD(DetectorConfig(width_mult=args.width_mult,
                                         input_hw=(ds.height, ds.width)))
@@ -162,7 +190,7 @@ def train(args: argparse.Namespace) -> dict:
     log.info("detector: %d parameters, %d anchors, feature maps %s", n_params,
              len(model.anchors), model.anchor_spec.feature_maps)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch, sched = Schedule.for_run(args, len(tr))
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
     start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if args.resume:
         _, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
@@ -179,7 +207,7 @@ def train(args: argparse.Namespace) -> dict:
             break
         model.train()
         t_ep = Timer()
-        perm = torch.from_numpy(tr)[torch.randperm(len(tr), generator=gen)]
+        perm = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)]
         it = batches(steps_per_epoch, f"detector epoch {epoch}", no_progress=args.no_progress)
         tot = tc = tb = 0.0
         n = 0
@@ -191,7 +219,7 @@ def train(args: argparse.Namespace) -> dict:
             lr = sched.lr(sched.progress(step, timer.elapsed()))
             set_lr(opt, lr)
             cls, reg = model(to_det_input(x01))
-            lc, lb = ssd_loss(cls, reg, tg, model.anchors)
+            lc, lb = ssd_loss(cls, reg, tg, model.anchors, neg_iou_threshold=args.neg_iou)
             loss = lc + lb
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -210,10 +238,10 @@ def train(args: argparse.Namespace) -> dict:
             last = sched.done(step, timer.elapsed()) or epoch == args.epochs
             if epoch % args.eval_every == 0 or last:
                 val_loss, vm = run_eval(model, ds.images, targets, va,
-                                        score_thr=args.score_threshold)
+                                        score_thr=args.score_threshold, neg_iou=args.neg_iou)
                 val_map = vm["mAP@0.5"]
             else:
-                val_loss, _ = _val_loss(model, ds.images, targets, va)
+                val_loss, _ = _val_loss(model, ds.images, targets, va, neg_iou=args.neg_iou)
         row = {"epoch": epoch, "train_loss": tot / max(1, n), "train_cls": tc / max(1, n),
                "train_box": tb / max(1, n), "val_loss": val_loss, "val_mAP50": val_map, "lr": lr,
                "epoch_s": t_ep.elapsed(), "elapsed_s": timer.elapsed(), "samples": n}
@@ -237,7 +265,8 @@ def train(args: argparse.Namespace) -> dict:
         model.load_state_dict(load_checkpoint(out / "best.pt", kind="detection")["model"])
     test = {}
     if len(te):
-        test_loss, test = run_eval(model, ds.images, targets, te, score_thr=args.score_threshold)
+        test_loss, test = run_eval(model, ds.images, targets, te, score_thr=args.score_threshold,
+                                   neg_iou=args.neg_iou, conditions=ds.conditions)
         test["loss"] = test_loss
         test["n_frames"] = int(len(te))
         log.info("test: mAP@0.5 %.4f, in-lane<=40m recall %.3f precision %.3f (n=%d)",
@@ -267,13 +296,14 @@ def train(args: argparse.Namespace) -> dict:
 
 
 @torch.no_grad()
-def _val_loss(model, images, targets, idx, batch: int = 256):
+def _val_loss(model, images, targets, idx, batch: int = 256, neg_iou: float | None = None):
     model.eval()
     tot = 0.0
     for s in range(0, len(idx), batch):
         ii = idx[s:s + batch]
         cls, reg = model(to_det_input(images[ii].float() / 255.0))
-        lc, lb = ssd_loss(cls, reg, [targets[i] for i in ii], model.anchors)
+        lc, lb = ssd_loss(cls, reg, [targets[i] for i in ii], model.anchors,
+                          neg_iou_threshold=neg_iou)
         tot += float(lc + lb) * len(ii)
     return tot / max(1, len(idx)), None
 

@@ -55,6 +55,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aug-prob", type=float, default=0.5, help="per-sample augmentation chance")
     p.add_argument("--patience", type=int, default=8,
                    help="early stopping: epochs without validation improvement")
+    p.add_argument("--select-by", default="val_mse", choices=["val_mse", "val_mae"],
+                   help="validation metric for best.pt and early stopping; val_mae is robust to "
+                        "the few sharp-turn frames that can dominate the validation MSE (one "
+                        "percent of the frames carried 73%% of it for sim-v3-bm)")
     p.add_argument("--test-fraction", type=float, default=15 / 80)
     p.add_argument("--val-fraction", type=float, default=0.1,
                    help="share of the training drives held out for early stopping")
@@ -209,10 +213,12 @@ def train(args: argparse.Namespace) -> dict:
         csvlog.append(row)
         log.info("epoch %d: train %.5f val mse %.5f mae %.4f lr %.2e (%.0f s)", epoch,
                  train_loss, val_mse, val_mae, lr, row["epoch_s"])
-        best, bad = checkpoint_epoch(out, val_mse, best, bad, kind="steering",
+        score = val_mae if args.select_by == "val_mae" and len(va) else val_mse
+        best, bad = checkpoint_epoch(out, score, best, bad, kind="steering",
                                      model_name=args.model, model=model, opt=opt, epoch=epoch,
                                      step=step, timer=timer, args=args,
-                                     best_extra={"val_mse": val_mse},
+                                     best_extra={"val_mse": val_mse, "val_mae": val_mae,
+                                                 "selected_by": args.select_by},
                                      last_extra={"torch_rng": torch.get_rng_state()})
         plot_curves(csvlog.read(), out / "curves.png", f"{args.model}: MSE",
                     [("train_loss", "train (augmented)"), ("val_mse", "validation")])

@@ -5,8 +5,9 @@ from torchvision.models.detection._utils import BoxCoder
 from torchvision.models.detection.anchor_utils import DefaultBoxGenerator
 from torchvision.models.detection.image_list import ImageList
 
-from dualdrive_training.detector import (MobileNetSSD, cxcywh_to_xyxy, decode, encode,
-                                         evaluate_detections, generate_anchors, ssd_loss)
+from dualdrive_training.detector import (MobileNetSSD, box_iou, cxcywh_to_xyxy, decode, encode,
+                                         evaluate_detections, generate_anchors, in_lane_region,
+                                         ssd_loss)
 
 
 def test_anchors_equal_torchvision_default_box_generator():
@@ -60,3 +61,59 @@ def test_recall_by_distance_names_the_missed_range():
     r = evaluate_detections(dets, gts)["in_lane_40m_recall_by_distance"]
     assert r["0-10m"] == 1.0 and r["30-40m"] == 0.0
     assert math.isnan(r["10-20m"]) and math.isnan(r["20-30m"])
+
+
+def test_ignore_zone_drops_near_copies_of_a_box_from_the_negatives():
+    m = MobileNetSSD()
+    anchors = m.anchors
+    box = torch.tensor([[0.40, 0.50, 0.55, 0.65]])
+    iou = box_iou(box, cxcywh_to_xyxy(anchors))[0]
+    zone = (iou >= 0.4) & (iou < 0.5)
+    assert zone.any(), "the test box needs anchors in the ignore zone"
+    tg = [{"boxes": box, "labels": torch.tensor([1])}]
+    cls = torch.zeros(1, len(anchors), 3)
+    cls[0, zone, 1] = 8.0           # the near copies say "car" confidently
+    reg = torch.zeros(1, len(anchors), 4)
+    plain, _ = ssd_loss(cls, reg, tg, anchors)
+    ignored, _ = ssd_loss(cls, reg, tg, anchors, neg_iou_threshold=0.4)
+    # Without the zone the confident near copies are the hardest negatives and cost a lot.
+    assert plain > ignored + 1.0
+    # Anchors outside the zone are still negatives: a confident far anchor costs the same.
+    far = iou == 0
+    cls2 = cls.clone()
+    cls2[0, torch.nonzero(far)[0], 1] = 8.0
+    ignored2, _ = ssd_loss(cls2, reg, tg, anchors, neg_iou_threshold=0.4)
+    assert ignored2 > ignored + 1.0
+
+
+def test_precision_there_counts_only_false_alarms_in_the_region():
+    roi_box = torch.tensor([[0.45, 0.6, 0.55, 0.7]])        # in-lane car ahead, 15 m
+    gts = [{"boxes": roi_box, "labels": torch.tensor([1]),
+            "in_lane": torch.tensor([True]), "distance": torch.tensor([15.0])}]
+    hit = roi_box[0]
+    off_region = torch.tensor([0.0, 0.1, 0.08, 0.2])         # sky, top left: no brake there
+    in_region = torch.tensor([0.3, 0.8, 0.4, 0.9])           # road ahead, nothing there
+    dets = [{"boxes": torch.stack([hit, off_region]), "scores": torch.tensor([0.9, 0.9]),
+             "labels": torch.tensor([1, 1])}]
+    r = evaluate_detections(dets, gts)
+    assert r["in_lane_40m_recall"] == 1.0
+    assert r["in_lane_40m_precision"] == 0.5                 # the whole image's miss counts
+    assert r["in_lane_40m_precision_there"] == 1.0           # not in the region
+    dets[0]["boxes"] = torch.stack([hit, in_region])
+    r = evaluate_detections(dets, gts)
+    assert r["in_lane_40m_precision_there"] == 0.5
+    assert in_lane_region(in_region[None]).item() and not in_lane_region(off_region[None]).item()
+
+
+def test_recall_by_condition_names_the_condition_that_misses():
+    box = torch.tensor([[0.45, 0.6, 0.55, 0.7]])
+    g = {"boxes": box, "labels": torch.tensor([1]), "in_lane": torch.tensor([True]),
+         "distance": torch.tensor([25.0])}
+    hit = {"boxes": box, "scores": torch.tensor([0.9]), "labels": torch.tensor([1])}
+    miss = {"boxes": torch.zeros(0, 4), "scores": torch.zeros(0),
+            "labels": torch.zeros(0, dtype=torch.long)}
+    r = evaluate_detections([hit, miss, hit], [g, g, g],
+                            conditions=["city/day/sunny", "highway/night/rain", "city/day/sunny"])
+    by = r["in_lane_40m_recall_by_condition"]
+    assert by["city/day/sunny"] == {"recall": 1.0, "n": 2}
+    assert by["highway/night/rain"] == {"recall": 0.0, "n": 1}

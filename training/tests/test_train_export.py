@@ -138,3 +138,38 @@ def test_feature_maps_png(tiny_dataset, tmp_path):
     assert fm(["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--out", str(out),
                "--maps", "4"]) == 0
     assert out.stat().st_size > 1000
+
+
+def test_oversample_in_lane_repeats_only_frames_with_a_near_in_lane_vehicle():
+    t = lambda lane, dist: {"in_lane": torch.tensor(lane, dtype=torch.bool),  # noqa: E731
+                            "distance": torch.tensor(dist, dtype=torch.float32)}
+    targets = [t([True], [12.0]), t([False], [5.0]), t([True], [60.0]), t([], [])]
+    idx = np.arange(4)
+    assert train_detector.oversample_in_lane(idx, targets, 1).tolist() == [0, 1, 2, 3]
+    assert train_detector.oversample_in_lane(idx, targets, 3).tolist() == [0, 0, 0, 1, 2, 3]
+
+
+def test_detector_ignore_zone_and_in_lane_oversampling_run(tiny_dataset, tmp_path):
+    out = tmp_path / "det"
+    argv = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch-size", "16",
+            "--max-steps-per-epoch", "2", "--no-progress", "--neg-iou", "0.4",
+            "--oversample-in-lane", "3"]
+    assert train_detector.main(argv) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for t in ("0.5", "0.7"):
+        p = m["test"]["at_thresholds"][t]
+        assert {"in_lane_40m_precision", "in_lane_40m_precision_there"} <= set(p)
+    assert "frames repeated 3x" in (out / "train.log").read_text()
+
+
+def test_select_by_val_mae_is_recorded_in_best_checkpoint(tiny_dataset, tmp_path):
+    out = tmp_path / "mae"
+    argv = ["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--out", str(out),
+            "--epochs", "2", "--batch-size", "32", "--max-steps-per-epoch", "1", "--no-progress",
+            "--select-by", "val_mae"]
+    assert train_steering.main(argv) == 0
+    best = torch.load(out / "best.pt", map_location="cpu")
+    assert best["selected_by"] == "val_mae"
+    rows = (out / "log.csv").read_text().splitlines()[1:]
+    maes = [float(r.split(",")[3]) for r in rows]
+    assert best["val_mae"] == pytest.approx(min(maes), abs=1e-5)
