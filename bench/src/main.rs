@@ -10,7 +10,9 @@ use std::time::{Duration, Instant};
 
 use anyhow::{anyhow, bail, Context, Result};
 use clap::Parser;
-use inference::{Expect, ExpectedOutput, ImageView, Model, ModelFile, Optimisation, Preprocessor};
+use inference::{
+    Expect, ExpectedOutput, ImageView, Model, ModelFile, Optimisation, Preprocessor, Rewrites,
+};
 use serde_json::Value;
 use tract_onnx::prelude::Framework;
 
@@ -128,6 +130,9 @@ struct Row {
     size_bytes: u64,
     params: u64,
     tract: Timing,
+    /// The same file without the load-time graph rewrites, timed in the same rounds (only when
+    /// a rewrite applies).
+    tract_unrewritten: Option<Timing>,
     ort: Option<Timing>,
     ort_note: Option<String>,
     /// Largest |tract − onnxruntime| over the first outputs.
@@ -234,8 +239,14 @@ fn parameter_count(path: &Path) -> Result<(u64, usize)> {
 /// the detector with brake-proc's (plain) and brake-proc's
 /// output expectations (anchor count from the metadata).
 fn load(spec: &Spec) -> Result<Model> {
+    load_with(spec, Rewrites::Apply)
+}
+
+/// Loads as steer-proc / brake-proc do, with the load-time graph rewrites on or off.
+fn load_with(spec: &Spec, rewrites: Rewrites) -> Result<Model> {
     match spec.kind {
-        Kind::Steering => Model::load(&spec.path, &Expect::steering(), Optimisation::Plain)
+        Kind::Steering => ModelFile::read(&spec.path)
+            .and_then(|f| f.into_model_with(&Expect::steering(), Optimisation::Plain, rewrites))
             .with_context(|| format!("cannot load {}", spec.path.display())),
         Kind::Detector => {
             let file = ModelFile::read(&spec.path)
@@ -259,7 +270,7 @@ fn load(spec: &Spec) -> Result<Model> {
                     },
                 ],
             };
-            file.into_model(&expect, Optimisation::Plain)
+            file.into_model_with(&expect, Optimisation::Plain, rewrites)
                 .with_context(|| format!("cannot load {}", spec.path.display()))
         }
     }
@@ -598,9 +609,20 @@ fn main() -> Result<()> {
             .len();
         let (params, _constants) = parameter_count(&spec.path)?;
         let mut model = load(spec)?;
-        let plan = model.plan_kind().to_string();
+        let plan = format!(
+            "{}, graph rewrites: {}",
+            model.plan_kind(),
+            inference::describe_rewrites(model.rewrites())
+        );
         let shape = model.metadata().input.shape();
         let (mut tract, input, first) = time_tract(&mut model, warmup, cli.iterations)?;
+        // The rewrites' share, measured alternately with the runtime's own load.
+        let mut unrewritten = if model.rewrites().is_empty() {
+            None
+        } else {
+            Some(load_with(spec, Rewrites::Skip)?)
+        };
+        let mut tract_unrewritten: Option<Timing> = None;
         let mut ort: Option<Timing> = None;
         let mut ort_first = Vec::new();
         let mut ort_note = cli.skip_ort.then(|| "skipped (--skip-ort)".to_string());
@@ -609,6 +631,15 @@ fn main() -> Result<()> {
                 let (t, _, _) = time_tract(&mut model, warmup, cli.iterations)?;
                 if t.p50_us < tract.p50_us {
                     tract = t;
+                }
+            }
+            if let Some(m) = unrewritten.as_mut() {
+                let (t, _, _) = time_tract(m, warmup, cli.iterations)?;
+                if tract_unrewritten
+                    .as_ref()
+                    .is_none_or(|o| t.p50_us < o.p50_us)
+                {
+                    tract_unrewritten = Some(t);
                 }
             }
             if ort_note.is_none() {
@@ -624,6 +655,7 @@ fn main() -> Result<()> {
             }
         }
         drop(model);
+        drop(unrewritten);
         let mut row = Row {
             label: spec.label.to_string(),
             file: spec.path.display().to_string(),
@@ -631,6 +663,7 @@ fn main() -> Result<()> {
             size_bytes,
             params,
             tract,
+            tract_unrewritten,
             process: spec.process,
             ..Row::default()
         };
@@ -798,6 +831,13 @@ fn render(
             ms(r.tract.mean_us),
             r.tract.n
         ));
+        if let Some(u) = &r.tract_unrewritten {
+            md.push_str(&format!(
+                "; without the graph rewrites (same rounds) p50 {} ms, so the rewrites take {:.0}% off",
+                ms(u.p50_us),
+                (1.0 - r.tract.p50_us / u.p50_us) * 100.0
+            ));
+        }
         if let Some(o) = &r.ort {
             md.push_str(&format!(", onnxruntime mean {} ms", ms(o.mean_us)));
         }

@@ -684,7 +684,11 @@ fn profile_model(
     // The runtime's own load (steer-proc: plain; brake-proc: auto), for its plan choice, its
     // input (a mid-gray frame through the model's preprocessing) and a reference timing.
     let mut runtime = crate::load(spec)?;
-    let runtime_plan = runtime.plan_kind().to_string();
+    let runtime_plan = format!(
+        "{}, graph rewrites: {}",
+        runtime.plan_kind(),
+        inference::describe_rewrites(runtime.rewrites())
+    );
     let shape = runtime.metadata().input.shape();
     let (_, input_values, _) = crate::time_tract(&mut runtime, warmup as u64, 10)?;
     let input = Tensor::from_shape(&shape, &input_values)?;

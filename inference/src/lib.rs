@@ -18,6 +18,7 @@ pub mod metadata;
 pub mod model;
 pub mod prep;
 pub mod process;
+pub mod rewrite;
 pub mod synthetic;
 #[cfg(feature = "testing")]
 pub mod testing;
@@ -31,8 +32,8 @@ pub use metadata::{
     AnchorSpec, DetectionMetadata, InputColor, InputSpec, MetadataError, ModelMetadata, Task,
 };
 pub use model::{
-    max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model, ModelFile, Optimisation,
-    RunError,
+    describe_rewrites, max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model,
+    ModelFile, Optimisation, Rewrites, RunError,
 };
 pub use prep::{ImageView, PrepError, Preprocessor};
 pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};

@@ -15,6 +15,7 @@ use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
 use crate::metadata::{MetadataError, ModelMetadata, Task};
+use crate::rewrite::{self, Rewritten};
 
 /// Why a model file cannot be used; always names the file.
 #[derive(Debug, thiserror::Error)]
@@ -131,6 +132,14 @@ pub enum Optimisation {
     ConvNhwc,
     /// Build both, check they agree, keep the faster one (measured at start).
     Auto,
+}
+
+/// Whether [`ModelFile::into_model_with`] applies the load-time graph rewrites of
+/// [`crate::rewrite`] (each is checked against the unrewritten plan before it is used).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Rewrites {
+    Apply,
+    Skip,
 }
 
 /// A decoded model file with its metadata, not yet checked against shapes.
@@ -291,19 +300,23 @@ impl ModelFile {
             .unwrap_or_default()
     }
 
-    /// Checks shapes, pins the input to batch 1, optimises and prepares a reusable state.
+    /// Checks shapes, pins the input to batch 1, applies the graph rewrites, optimises and
+    /// prepares a reusable state.
     pub fn into_model(
         self,
         expect: &Expect,
         optimisation: Optimisation,
     ) -> Result<Model, LoadError> {
-        self.check_input()?;
+        self.into_model_with(expect, optimisation, Rewrites::Apply)
+    }
+
+    /// The input pinned to the metadata's shape, typed.
+    fn typed(&self, proto: &pb::ModelProto) -> Result<TypedModel, LoadError> {
         let input_shape = self.metadata.input.shape();
-        let names = self.output_names();
         let inference = onnx()
-            .model_for_proto_model(&self.proto)
+            .model_for_proto_model(proto)
             .map_err(|e| self.fail(LoadErrorKind::Graph(format!("{e:#}"))))?;
-        let typed = inference
+        inference
             .with_input_fact(0, f32::fact(input_shape).into())
             .and_then(|m| m.into_typed())
             .map_err(|e| {
@@ -311,7 +324,62 @@ impl ModelFile {
                     input: shape_text(&input_shape),
                     detail: format!("{e:#}"),
                 })
-            })?;
+            })
+    }
+
+    /// The rewritten model when a rewrite applies and its plain plan agrees with the original's
+    /// on a probe input; otherwise the original (a warning says why).
+    fn rewritten(&self, original: TypedModel) -> (TypedModel, Vec<Rewritten>) {
+        let mut proto = self.proto.clone();
+        let done = rewrite::apply(&mut proto);
+        if done.is_empty() {
+            return (original, done);
+        }
+        let candidate = match self.typed(&proto) {
+            Ok(m) => m,
+            Err(e) => {
+                tracing::warn!(model = %self.path.display(), error = %e, "rewritten graph does not type, using the original");
+                return (original, Vec::new());
+            }
+        };
+        let input = probe_input(&self.metadata.input.shape());
+        let outputs = |m: &TypedModel| -> TractResult<Vec<f32>> {
+            let mut state = m.clone().into_optimized()?.into_runnable()?.spawn()?;
+            Ok(time_runs(&mut state, &input, 1)?.0)
+        };
+        match (outputs(&original), outputs(&candidate)) {
+            (Ok(reference), Ok(found)) => {
+                let diff = max_abs_diff(&reference, &found);
+                let scale = reference.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                if diff <= 1e-5 * scale {
+                    tracing::debug!(
+                        max_abs_diff = diff,
+                        "rewritten graph agrees with the original"
+                    );
+                    (candidate, done)
+                } else {
+                    tracing::warn!(model = %self.path.display(), max_abs_diff = diff, "rewritten graph disagrees with the original, using the original");
+                    (original, Vec::new())
+                }
+            }
+            (Err(e), _) | (_, Err(e)) => {
+                tracing::warn!(model = %self.path.display(), error = %format!("{e:#}"), "cannot check the rewritten graph, using the original");
+                (original, Vec::new())
+            }
+        }
+    }
+
+    /// [`ModelFile::into_model`] with the graph rewrites on or off (bench times both).
+    pub fn into_model_with(
+        self,
+        expect: &Expect,
+        optimisation: Optimisation,
+        rewrites: Rewrites,
+    ) -> Result<Model, LoadError> {
+        self.check_input()?;
+        let input_shape = self.metadata.input.shape();
+        let names = self.output_names();
+        let typed = self.typed(&self.proto)?;
         let found: Vec<(String, String, Option<Vec<usize>>)> = (0..typed.outputs.len())
             .map(|i| {
                 let name = names.get(i).cloned().unwrap_or_else(|| format!("#{i}"));
@@ -379,11 +447,16 @@ impl ModelFile {
             }));
         }
         let started = Instant::now();
+        let (typed, rewrites) = match rewrites {
+            Rewrites::Apply => self.rewritten(typed),
+            Rewrites::Skip => (typed, Vec::new()),
+        };
         let (state, plan_kind) = self.optimise(typed, optimisation)?;
         tracing::info!(
             model = %self.path.display(),
             name = %self.metadata.model_name,
             plan = plan_kind,
+            rewrites = %describe_rewrites(&rewrites),
             input = %shape_text(&input_shape),
             outputs = %describe_found(),
             optimise_ms = started.elapsed().as_millis() as u64,
@@ -401,6 +474,7 @@ impl ModelFile {
             metadata: self.metadata,
             state,
             plan_kind,
+            rewrites,
             input: Arc::new(input),
             outputs,
             output_index,
@@ -465,6 +539,27 @@ impl ModelFile {
     }
 }
 
+/// "none", or "KIND: node, node; KIND: node" for the log.
+pub fn describe_rewrites(rewrites: &[Rewritten]) -> String {
+    if rewrites.is_empty() {
+        return "none".to_string();
+    }
+    let mut kinds: Vec<&str> = rewrites.iter().map(|r| r.kind).collect();
+    kinds.dedup();
+    kinds
+        .iter()
+        .map(|k| {
+            let nodes: Vec<&str> = rewrites
+                .iter()
+                .filter(|r| r.kind == *k)
+                .map(|r| r.node.as_str())
+                .collect();
+            format!("{k}: {}", nodes.join(", "))
+        })
+        .collect::<Vec<_>>()
+        .join("; ")
+}
+
 /// A deterministic input in the range of normalised pixels, for checking plans against each
 /// other.
 fn probe_input(shape: &[usize]) -> Tensor {
@@ -522,6 +617,7 @@ pub struct Model {
     metadata: ModelMetadata,
     state: TypedSimpleState,
     plan_kind: &'static str,
+    rewrites: Vec<Rewritten>,
     /// Reused between runs: tract drops its reference after each run, so the next frame is
     /// written in place.
     input: Arc<Tensor>,
@@ -565,6 +661,11 @@ impl Model {
     /// Which plan was chosen ("plain", "conv_nhwc (verified)", ...).
     pub fn plan_kind(&self) -> &'static str {
         self.plan_kind
+    }
+
+    /// The load-time graph rewrites in use (empty when none applied).
+    pub fn rewrites(&self) -> &[Rewritten] {
+        &self.rewrites
     }
 
     fn tract_error(&self, e: TractError) -> RunError {
@@ -687,6 +788,44 @@ mod tests {
             model.run().unwrap();
             assert!((model.output(0)[0] - 0.75).abs() < 1e-6);
         }
+    }
+
+    #[test]
+    fn shipped_modified_pilotnet_gets_its_stem_rewritten_with_the_same_output() {
+        let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        let input = probe_input(&[1, 1, 120, 160]);
+        let values = input
+            .try_as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
+            .expect("probe");
+        let run = |file: &str, rewrites: Rewrites| {
+            let mut model = ModelFile::read(models.join(file))
+                .and_then(|f| f.into_model_with(&Expect::steering(), Optimisation::Plain, rewrites))
+                .expect("load");
+            model.fill_input(|x| x.copy_from_slice(&values)).unwrap();
+            model.run().unwrap();
+            (model.output(0)[0], model.rewrites().to_vec())
+        };
+        let (with, rewrites) = run("pilotnet_modified.onnx", Rewrites::Apply);
+        let (without, none) = run("pilotnet_modified.onnx", Rewrites::Skip);
+        assert!(none.is_empty());
+        assert_eq!(
+            rewrites,
+            vec![
+                Rewritten {
+                    node: "/features/features.0/features.0.0/Conv".to_string(),
+                    kind: rewrite::SINGLE_CHANNEL_CONV_AS_DEPTHWISE,
+                },
+                Rewritten {
+                    node: "/features/features.0/features.0.1/Conv".to_string(),
+                    kind: rewrite::ONE_CHANNEL_EXPANSION_AS_DEPTHWISE,
+                }
+            ]
+        );
+        assert!((with - without).abs() <= 1e-6, "{with} vs {without}");
+        // The original PilotNet's first conv has 24 output channels: nothing to rewrite.
+        let (_, rewrites) = run("pilotnet.onnx", Rewrites::Apply);
+        assert!(rewrites.is_empty(), "{rewrites:?}");
     }
 
     #[test]

@@ -224,3 +224,124 @@ pub fn detector_metadata(
     .map(|(k, v)| (k.to_string(), v))
     .collect()
 }
+
+/// A one-channel convolution and a ReLU: input `[1, 1, h, w]`, a `k`x`k` kernel with `stride` and
+/// `pad` on every side, an optional bias; output `features`. For the graph-rewrite tests.
+pub fn single_channel_conv_model(
+    h: i64,
+    w: i64,
+    k: i64,
+    stride: i64,
+    pad: i64,
+    bias: Option<f32>,
+) -> Vec<u8> {
+    let taps: Vec<f32> = (0..k * k).map(|i| 0.3 - 0.07 * i as f32).collect();
+    let out_h = (h + 2 * pad - k) / stride + 1;
+    let out_w = (w + 2 * pad - k) / stride + 1;
+    let mut inputs = vec!["x", "conv.weight"];
+    let mut initializer = vec![f32_tensor("conv.weight", &[1, 1, k, k], &taps)];
+    if let Some(b) = bias {
+        inputs.push("conv.bias");
+        initializer.push(f32_tensor("conv.bias", &[1], &[b]));
+    }
+    let graph = pb::GraphProto {
+        name: "synthetic_single_channel_conv".to_string(),
+        node: vec![
+            node(
+                "Conv",
+                &inputs,
+                "conv",
+                vec![
+                    attr_ints("kernel_shape", &[k, k]),
+                    attr_ints("strides", &[stride, stride]),
+                    attr_ints("pads", &[pad, pad, pad, pad]),
+                    attr_ints("dilations", &[1, 1]),
+                    attr_int("group", 1),
+                ],
+            ),
+            node("Relu", &["conv"], "features", vec![]),
+        ],
+        initializer,
+        input: vec![value_info("x", &[1, 1, h, w])],
+        output: vec![value_info("features", &[1, 1, out_h, out_w])],
+        ..Default::default()
+    };
+    model(
+        graph,
+        &steering_metadata("single_channel_conv", h as usize, w as usize),
+    )
+}
+
+/// A 1x1 convolution from one channel to `c` channels (weights `0.5 - 0.3 i`), optional bias,
+/// then a ReLU: input `[1, 1, h, w]`, output `features`. For the graph-rewrite tests.
+pub fn one_channel_expansion_model(h: i64, w: i64, c: i64, bias: Option<f32>) -> Vec<u8> {
+    let weights: Vec<f32> = (0..c).map(|i| 0.5 - 0.3 * i as f32).collect();
+    let mut inputs = vec!["x", "expand.weight"];
+    let mut initializer = vec![f32_tensor("expand.weight", &[c, 1, 1, 1], &weights)];
+    if let Some(b) = bias {
+        inputs.push("expand.bias");
+        initializer.push(f32_tensor("expand.bias", &[c], &vec![b; c as usize]));
+    }
+    let graph = pb::GraphProto {
+        name: "synthetic_one_channel_expansion".to_string(),
+        node: vec![
+            node(
+                "Conv",
+                &inputs,
+                "expand",
+                vec![attr_ints("kernel_shape", &[1, 1]), attr_int("group", 1)],
+            ),
+            node("Relu", &["expand"], "features", vec![]),
+        ],
+        initializer,
+        input: vec![value_info("x", &[1, 1, h, w])],
+        output: vec![value_info("features", &[1, c, h, w])],
+        ..Default::default()
+    };
+    model(
+        graph,
+        &steering_metadata("one_channel_expansion", h as usize, w as usize),
+    )
+}
+
+/// Modified PilotNet's stem in small: a single-channel 5x5 stride-2 conv (padding 2), a 1x1
+/// expansion to `c` channels with bias, a ReLU. Input `[1, 1, h, w]`, output `features`.
+pub fn single_channel_stem_model(h: i64, w: i64, c: i64) -> Vec<u8> {
+    let taps: Vec<f32> = (0..25).map(|i| 0.2 - 0.015 * i as f32).collect();
+    let weights: Vec<f32> = (0..c).map(|i| 0.4 - 0.25 * i as f32).collect();
+    let biases: Vec<f32> = (0..c).map(|i| 0.05 * i as f32).collect();
+    let graph = pb::GraphProto {
+        name: "synthetic_single_channel_stem".to_string(),
+        node: vec![
+            node(
+                "Conv",
+                &["x", "stem.weight"],
+                "stem",
+                vec![
+                    attr_ints("kernel_shape", &[5, 5]),
+                    attr_ints("strides", &[2, 2]),
+                    attr_ints("pads", &[2, 2, 2, 2]),
+                ],
+            ),
+            node(
+                "Conv",
+                &["stem", "expand.weight", "expand.bias"],
+                "expand",
+                vec![attr_ints("kernel_shape", &[1, 1])],
+            ),
+            node("Relu", &["expand"], "features", vec![]),
+        ],
+        initializer: vec![
+            f32_tensor("stem.weight", &[1, 1, 5, 5], &taps),
+            f32_tensor("expand.weight", &[c, 1, 1, 1], &weights),
+            f32_tensor("expand.bias", &[c], &biases),
+        ],
+        input: vec![value_info("x", &[1, 1, h, w])],
+        output: vec![value_info("features", &[1, c, h / 2, w / 2])],
+        ..Default::default()
+    };
+    model(
+        graph,
+        &steering_metadata("single_channel_stem", h as usize, w as usize),
+    )
+}
