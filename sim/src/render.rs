@@ -20,6 +20,26 @@ const M_BODY: u8 = 2;
 const M_GLASS: u8 = 3;
 const M_EMIT: u8 = 4;
 const M_SHADOW: u8 = 5;
+/// A hot light (tail and brake lights at night): emissive like `M_EMIT`, but its packed
+/// colour is scaled by `LAMP_GAIN`, so it can be brighter than a byte per channel allows.
+/// A red lamp that a colour camera shows as pure red saturates a gray camera at night.
+const M_LAMP: u8 = 6;
+/// Emission gain of `M_LAMP`: the night tail colour [190, 20, 15] (luma 70) reads as 183
+/// (72 % gray) before fog; a brake light [255, 40, 30] (luma 103) saturates.
+const LAMP_GAIN: f32 = 2.6;
+/// Peak brightness a rain streak adds at night (gray levels, see `streaks`).
+const STREAK_NIGHT: f32 = 22.0;
+/// At night a vehicle is labelled only while its brightest visible light stands out from
+/// the fog by at least this many gray levels after the shader's fog (`(L - fog) * fog(z /
+/// visibility)`): fainter than a rain streak, it is lost in the streaks (and the glow of
+/// other lights).
+const NIGHT_MIN_CONTRAST: f32 = STREAK_NIGHT;
+
+/// True for the materials that emit light (listed for the glow and the wet reflections).
+#[inline]
+fn is_emissive(mat: u8) -> bool {
+    mat == M_EMIT || mat == M_LAMP
+}
 const M_ROAD: u8 = ATTR_FLAG | 1;
 const M_JUNCTION: u8 = ATTR_FLAG | 2;
 const M_FACADE: u8 = ATTR_FLAG | 3;
@@ -100,6 +120,9 @@ pub struct Renderer {
     lamp_lut: Vec<f32>,
     emissive: Vec<(u32, [f32; 3])>,
     bbox: Vec<[i32; 5]>,
+    /// Per vehicle id: the largest fog contrast `(L - fog) * fog(z / visibility)` of its
+    /// visible light pixels (gray levels), for the night labels.
+    light_contrast: Vec<f32>,
     seed: u64,
     /// Lamp heads near the camera (camera-centred world frame).
     lamps: Vec<(f32, f32)>,
@@ -313,6 +336,7 @@ impl Renderer {
             hill: Vec::new(),
             emissive: Vec::new(),
             bbox: Vec::new(),
+            light_contrast: Vec::new(),
             seed: cfg.seed,
             lamps: Vec::new(),
             lamp_sd: Vec::new(),
@@ -421,11 +445,14 @@ impl Renderer {
             .unwrap_or(0);
         if self.bbox.len() < max_id + 1 {
             self.bbox.resize(max_id + 1, [0; 5]);
+            self.light_contrast.resize(max_id + 1, 0.0);
         }
         for &i in drawn {
             self.bbox[traffic.vehicles[i].id as usize] = [i32::MAX, i32::MAX, -1, -1, 0];
+            self.light_contrast[traffic.vehicles[i].id as usize] = f32::NEG_INFINITY;
         }
         let w = self.g.w;
+        let fog_gray = luma(self.look.fog);
         for (i, &id) in self.g.id.iter().enumerate() {
             if id != 0 {
                 let b = &mut self.bbox[id as usize];
@@ -435,6 +462,21 @@ impl Renderer {
                 b[2] = b[2].max(x);
                 b[3] = b[3].max(y);
                 b[4] += 1;
+                let mc = self.g.mc[i];
+                let mat = (mc & 0xff) as u8;
+                if self.look.night && is_emissive(mat) && self.g.iz[i] > 0.0 {
+                    // What the shader does to an emissive pixel: `emit * f + fog * (1 - f)`.
+                    let col = [
+                        ((mc >> 8) & 0xff) as f32,
+                        ((mc >> 16) & 0xff) as f32,
+                        (mc >> 24) as f32,
+                    ];
+                    let gain = if mat == M_LAMP { LAMP_GAIN } else { 1.0 };
+                    let f = fog(1.0 / self.g.iz[i] / self.look.visibility);
+                    let k = (luma(col) * gain - fog_gray) * f;
+                    let lc = &mut self.light_contrast[id as usize];
+                    *lc = lc.max(k);
+                }
             }
         }
         let lane_d = road.forward_lanes().map(|i| road.lanes[i]).min_by(|a, b| {
@@ -453,7 +495,19 @@ impl Renderer {
                 road.s_dist(ego.s, v.s).abs() - 0.5 * (crate::ego::EGO_LENGTH_M + v.length) as f64;
             // Drop vehicles the fog has hidden (nothing a detector could see).
             let trans = (-(gap.max(0.0) as f32) / self.look.visibility).exp();
-            if trans < 0.12 && !self.look.night {
+            if self.look.night {
+                // At night the body is dark beyond the headlights: a vehicle shows by its
+                // lights, which fade like every emissive pixel. Without a visible light (seen
+                // from the side, lights hidden) its body is all there is: the day rule.
+                let lc = self.light_contrast[v.id as usize];
+                if lc.is_finite() {
+                    if lc < NIGHT_MIN_CONTRAST {
+                        continue;
+                    }
+                } else if trans < 0.12 {
+                    continue;
+                }
+            } else if trans < 0.12 {
                 continue;
             }
             let in_lane = lane_d.is_some_and(|l| (v.d - l.d as f64).abs() < 0.5 * l.width as f64)
@@ -584,6 +638,10 @@ impl Renderer {
                         albedo = [0.0; 3];
                         emit = col;
                     }
+                    M_LAMP => {
+                        albedo = [0.0; 3];
+                        emit = mul3(col, LAMP_GAIN);
+                    }
                     M_SHADOW => {
                         albedo = col;
                     }
@@ -632,7 +690,7 @@ impl Renderer {
                     };
                     c = lerp3(c, refl, wet_refl * k);
                 }
-                if mat == M_EMIT {
+                if is_emissive(mat) {
                     self.emissive.push((i as u32, c));
                 }
                 // Fog: contrast decays with distance towards the fog colour.
@@ -723,7 +781,7 @@ impl Renderer {
             }
             // Reflections hang from the bottom edge of each light only (once per column).
             let below_is_light =
-                y + 1 < h && (self.g.mc[(i as usize) + w as usize] & 0xff) as u8 == M_EMIT;
+                y + 1 < h && is_emissive((self.g.mc[(i as usize) + w as usize] & 0xff) as u8);
             if look.rain && !below_is_light {
                 let iz = self.g.iz[i as usize];
                 let len = ((12.0 * scale) * (iz * 25.0).clamp(0.2, 1.5)) as i32;
@@ -752,7 +810,7 @@ impl Renderer {
         let mut rng = Rng::new(self.seed.wrapping_mul(31).wrapping_add(tick));
         let n = (w * h) / 260;
         let len = (h as f32 * 0.07).max(4.0);
-        let amount = if self.look.night { 22.0 } else { 38.0 };
+        let amount = if self.look.night { STREAK_NIGHT } else { 38.0 };
         for _ in 0..n {
             let x0 = rng.range(0.0, w as f32);
             let y0 = rng.range(-len, h as f32);
@@ -776,6 +834,12 @@ impl Renderer {
             }
         }
     }
+}
+
+/// Gray value of a colour (the weights `put` uses).
+#[inline]
+fn luma(c: [f32; 3]) -> f32 {
+    0.299 * c[0] + 0.587 * c[1] + 0.114 * c[2]
 }
 
 /// Writes a shaded pixel (gray = 0.299 R + 0.587 G + 0.114 B, as the ONNX metadata says).
@@ -1441,7 +1505,9 @@ impl SceneBuilder {
         } else {
             [150, 25, 20]
         };
-        let tail = if night || v.braking {
+        let tail = if night {
+            pack(M_LAMP, tail_col)
+        } else if v.braking {
             pack(M_EMIT, tail_col)
         } else {
             pack(M_FLAT, tail_col)
@@ -1620,6 +1686,195 @@ mod tests {
         put(&mut out, 0, false, [f32::INFINITY, f32::NAN, 10.0]);
         assert_eq!(out, [255, 0, 10]);
     }
+
+    /// One car `gap` m (bumper to bumper) ahead in the ego lane, nothing else on the road,
+    /// rendered once. Returns the renderer (for its G-buffer), the frame, the labels and the
+    /// car's id.
+    fn lone_car(
+        cond: &str,
+        gap: f64,
+        braking: bool,
+        camera: crate::CameraConfig,
+    ) -> (Renderer, Vec<u8>, Vec<VehicleTruth>, u16) {
+        let mut cfg = WorldConfig::new(7, cond.parse().expect("condition"));
+        cfg.camera = camera;
+        let road = RoadNet::generate(cfg.condition.road, cfg.seed);
+        let lane = road.lanes[road.ego_lane];
+        let ego = Ego::new(5.0, lane.d as f64, 14.0, 18.0);
+        let mut traffic = Traffic::new(&road, cfg.seed, 1.0, crate::Scenario::Free, 18.0, 5.0);
+        let mut v = traffic
+            .vehicles
+            .iter()
+            .find(|v| v.category == Category::Car && !v.parked && v.height < 1.9)
+            .cloned()
+            .expect("a car");
+        v.s = ego.s + gap + 0.5 * (crate::ego::EGO_LENGTH_M + v.length) as f64;
+        v.d = lane.d as f64;
+        v.lane = Some(road.ego_lane);
+        v.dir = lane.dir;
+        v.braking = braking;
+        v.behaviour = crate::traffic::Behaviour::Cruise;
+        let id = v.id;
+        traffic.vehicles = vec![v];
+        let mut r = Renderer::new(&cfg);
+        let mut out = vec![0u8; cfg.camera.frame_bytes()];
+        let truth = r.render(&cfg, &road, &traffic, &ego, 0.0, 0, &mut out);
+        (r, out, truth, id)
+    }
+
+    fn mean(v: &[u8]) -> f32 {
+        v.iter().map(|&x| x as f32).sum::<f32>() / v.len().max(1) as f32
+    }
+
+    /// Gray levels of the car's light pixels, its body and the road in the rows it covers.
+    fn tail_body_road(r: &Renderer, out: &[u8], id: u16) -> (Vec<u8>, Vec<u8>, Vec<u8>) {
+        let (mut tail, mut body, mut road) = (Vec::new(), Vec::new(), Vec::new());
+        let w = r.g.w;
+        let rows: Vec<usize> = (0..r.g.id.len())
+            .filter(|&i| r.g.id[i] == id)
+            .map(|i| i / w)
+            .collect();
+        let (y0, y1) = (rows.iter().min().copied(), rows.iter().max().copied());
+        for (i, &px) in out.iter().enumerate().take(r.g.id.len()) {
+            let mat = (r.g.mc[i] & 0xff) as u8;
+            if r.g.id[i] == id {
+                if is_emissive(mat) {
+                    tail.push(px);
+                } else if mat == M_BODY {
+                    body.push(px);
+                }
+            } else if mat == M_ROAD
+                && y0.is_some_and(|y0| i / w >= y0)
+                && y1.is_some_and(|y1| i / w <= y1 + 2)
+            {
+                road.push(px);
+            }
+        }
+        (tail, body, road)
+    }
+
+    #[test]
+    fn night_tail_lights_outshine_the_car_and_the_road() {
+        for (cond, gaps, floor) in [
+            ("highway-night-clear", [10.0, 20.0, 30.0], 140.0),
+            ("city-night-clear", [10.0, 20.0, 30.0], 140.0),
+            ("highway-night-rain", [8.0, 12.0, 16.0], 110.0),
+        ] {
+            for gap in gaps {
+                let (r, out, _, id) = lone_car(cond, gap, false, Default::default());
+                let (tail, body, road) = tail_body_road(&r, &out, id);
+                let (t, b, g) = (mean(&tail), mean(&body), mean(&road));
+                let max = tail.iter().copied().max().unwrap_or(0);
+                eprintln!(
+                    "{cond} {gap} m: tail mean {t:.0} max {max} ({} px), body {b:.0}, road {g:.0}",
+                    tail.len()
+                );
+                assert!(!tail.is_empty(), "{cond} {gap} m: no tail-light pixels");
+                assert!(t > floor, "{cond} {gap} m: tail lights {t:.0} <= {floor}");
+                assert!(
+                    t > b + 60.0 && t > g + 60.0,
+                    "{cond} {gap} m: {t:.0} / {b:.0} / {g:.0}"
+                );
+                let (rb, outb, _, idb) = lone_car(cond, gap, true, Default::default());
+                let tb = mean(&tail_body_road(&rb, &outb, idb).0);
+                // Brighter still, unless both have saturated close up.
+                assert!(
+                    tb > t + 15.0 || (tb >= 250.0 && tb >= t),
+                    "{cond} {gap} m: brake {tb:.0} vs tail {t:.0}"
+                );
+            }
+        }
+        // The lights fade with the fog: the same car is dimmer further away in the rain.
+        let (r, out, _, id) = lone_car("highway-night-rain", 40.0, false, Default::default());
+        let far = mean(&tail_body_road(&r, &out, id).0);
+        let (r, out, _, id) = lone_car("highway-night-rain", 10.0, false, Default::default());
+        let near = mean(&tail_body_road(&r, &out, id).0);
+        assert!(
+            far < near - 30.0,
+            "rain fog: {far:.0} at 40 m vs {near:.0} at 10 m"
+        );
+    }
+
+    #[test]
+    fn night_labels_end_where_the_fog_swallows_the_lights() {
+        // A large camera, so the far car still covers plenty of pixels: it is the fog rule,
+        // not the 8-pixel minimum, that drops it.
+        let cam = crate::CameraConfig {
+            width: 640,
+            height: 480,
+            ..Default::default()
+        };
+        // Where (L - fog) * fog(z / visibility) falls to NIGHT_MIN_CONTRAST for a tail light
+        // in the night rain (visibility 45 m), about 125 m from the camera.
+        for (cond, gap, labelled) in [
+            ("highway-night-rain", 40.0, true),
+            ("highway-night-rain", 100.0, true),
+            ("highway-night-rain", 150.0, false),
+            ("highway-night-rain", 200.0, false),
+            ("highway-night-clear", 150.0, true),
+            ("highway-night-clear", 200.0, true),
+            // By day the rule is unchanged: exp(-gap / 55 m) >= 0.12, gap <= 116 m.
+            ("highway-day-rain", 100.0, true),
+            ("highway-day-rain", 150.0, false),
+        ] {
+            let (r, _, truth, id) = lone_car(cond, gap, false, cam);
+            let px = r.g.id.iter().filter(|&&i| i == id).count();
+            let lc = r.light_contrast.get(id as usize).copied().unwrap_or(0.0);
+            eprintln!(
+                "{cond} {gap} m: {px} px, light contrast {lc:.1}, {} labels",
+                truth.len()
+            );
+            assert!(px >= 20, "{cond} {gap} m: only {px} pixels");
+            assert_eq!(
+                truth.iter().any(|v| v.id == id),
+                labelled,
+                "{cond} {gap} m: light contrast {lc:.1}"
+            );
+        }
+    }
+
+    /// FNV-1a of a frame.
+    fn fnv(b: &[u8]) -> u64 {
+        b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| {
+            (h ^ x as u64).wrapping_mul(0x0100_0000_01b3)
+        })
+    }
+
+    #[test]
+    fn day_frames_are_unchanged_by_the_night_lights() {
+        // Hashes of frames from the renderer before night tail lights became `M_LAMP` (day
+        // frames of the sim-v4 dataset are byte-identical to sim-v3's).
+        let mut got = Vec::new();
+        for cond in [
+            "highway-day-sunny",
+            "highway-day-rain",
+            "city-day-sunny",
+            "city-day-rain",
+        ] {
+            for braking in [false, true] {
+                let (r, out, _, id) = lone_car(cond, 15.0, braking, Default::default());
+                assert!(
+                    r.g.mc.iter().all(|&mc| (mc & 0xff) as u8 != M_LAMP),
+                    "{cond}: a night lamp by day"
+                );
+                assert!(r.g.id.contains(&id));
+                got.push(fnv(&out));
+            }
+        }
+        eprintln!("{got:?}");
+        assert_eq!(got, DAY_HASHES);
+    }
+
+    const DAY_HASHES: [u64; 8] = [
+        15570584298821869611,
+        5139558019300232715,
+        18194502229266877208,
+        2604662457418455002,
+        14474186142990160238,
+        9051904562869088430,
+        8499089265348913525,
+        2615812107479421153,
+    ];
 
     #[test]
     fn a_short_buffer_is_refused_not_a_panic() {
