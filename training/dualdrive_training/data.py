@@ -42,6 +42,23 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+def frames_sha256(root: Path, frames: list[str]) -> str:
+    """sha256 over every frame's name and bytes, in order (a few seconds for 40,000 PNGs).
+
+    labels.csv alone does not identify a dataset: re-rendering the same drives with a changed
+    renderer gives identical labels and different pixels."""
+    h = hashlib.sha256()
+    for name in frames:
+        h.update(name.encode() + b"\n")
+        with open(root / name, "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
+
+
+def combine_sha256(*parts: str) -> str:
+    return hashlib.sha256("\n".join(parts).encode()).hexdigest()
+
+
 @dataclass
 class SteeringDataset:
     """A dataset held in RAM. ``images`` is uint8 [N, 1, H, W]; ``steering`` float32 [N]."""
@@ -54,6 +71,8 @@ class SteeringDataset:
     images: torch.Tensor        # [N, 1, H, W] uint8
     ticks: np.ndarray           # [N] float, frame order within a drive
     labels_sha256: str
+    #: sha256 over labels.csv and every frame's bytes: what identifies the data (and the cache).
+    content_sha256: str = ""
     extra: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -169,7 +188,10 @@ def load_dataset(root: str | os.PathLike, *, width: int = 160, height: int = 120
         # Keep whole drives: take rows drive by drive in a fixed shuffled order.
         rows = _subsample_by_drive(rows, max_frames)
     frames = [r["frame"] for r in rows]
-    key = hashlib.sha256((sha + "\n" + "\n".join(frames)).encode()).hexdigest()[:16]
+    # Keyed on the pixels too: a dataset re-rendered with identical labels must not reuse the
+    # decoded frames of the old one.
+    content = combine_sha256(sha, frames_sha256(root, frames))
+    key = content[:16]
     cache = Path(cache_dir) / f"frames-{key}-{width}x{height}.npy" if cache_dir else None
     if cache is not None and cache.is_file():
         arr = np.load(cache, mmap_mode=None)
@@ -197,6 +219,7 @@ def load_dataset(root: str | os.PathLike, *, width: int = 160, height: int = 120
         images=torch.from_numpy(arr),
         ticks=np.array([_num(r.get("tick"), i) for i, r in enumerate(rows)], dtype=np.float64),
         labels_sha256=sha,
+        content_sha256=content,
         extra={"dataset_json": meta, "target": target},
     )
 
@@ -209,7 +232,8 @@ def with_training_only(base: SteeringDataset, extras: list[SteeringDataset]
     test and validation splits stay ``base``'s, so test numbers stay comparable between runs
     with and without them. Drive ids get the extra dataset's position as a prefix (``x1:7``)
     so they never merge with ``base``'s drives. ``labels_sha256`` becomes the sha256 of all the
-    datasets' label hashes in order (``base``'s alone when there are no extras)."""
+    datasets' label hashes in order (``base``'s alone when there are no extras), and
+    ``content_sha256`` likewise."""
     if not extras:
         return base, np.zeros(0, dtype=np.int64)
     for e in extras:
@@ -230,6 +254,7 @@ def with_training_only(base: SteeringDataset, extras: list[SteeringDataset]
         images=torch.cat([base.images] + [e.images for e in extras]),
         ticks=np.concatenate([base.ticks] + [e.ticks for e in extras]),
         labels_sha256=sha,
+        content_sha256=combine_sha256(base.content_sha256, *[e.content_sha256 for e in extras]),
         extra={**base.extra, "training_only": [str(e.root) for e in extras]},
     )
     return combined, np.arange(len(base), len(combined), dtype=np.int64)

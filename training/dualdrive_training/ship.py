@@ -42,13 +42,20 @@ def frame_to_input(frame_u8: np.ndarray, mean: float, std: float) -> torch.Tenso
     return ((x - mean) / std).view(1, 1, *frame_u8.shape)
 
 
+def content_metadata(dataset_content_sha256: str | None) -> dict[str, str]:
+    return ({"dualdrive.dataset_content_sha256": dataset_content_sha256}
+            if dataset_content_sha256 else {})
+
+
 def ship_steering(model: nn.Module, name: str, models_dir: str | Path, *, dataset_sha256: str,
-                  test_metrics: dict, fixture_frame: np.ndarray | None = None) -> dict:
+                  test_metrics: dict, fixture_frame: np.ndarray | None = None,
+                  dataset_content_sha256: str | None = None) -> dict:
     models_dir = Path(models_dir)
     path = models_dir / f"{name}.onnx"
     ex.export_model(model, path, task="steering", model_name=name, input_shape=(1, 1, 120, 160),
                     mean=[STEERING_MEAN], std=[STEERING_STD], dataset_sha256=dataset_sha256,
-                    test_metrics=ex.clean_metrics(test_metrics))
+                    test_metrics=ex.clean_metrics(test_metrics),
+                    extra_metadata=content_metadata(dataset_content_sha256))
     frame = synthetic_frame() if fixture_frame is None else fixture_frame
     x = frame_to_input(frame, STEERING_MEAN, STEERING_STD)
     shapes = ex.write_fixtures(model, name, x, models_dir / "fixtures", ex.STEERING_OUTPUTS)
@@ -68,7 +75,7 @@ def detector_metadata(model: MobileNetSSD) -> dict[str, str]:
 
 def ship_detector(model: MobileNetSSD, models_dir: str | Path, *, dataset_sha256: str,
                   test_metrics: dict, fixture_frame: np.ndarray | None = None,
-                  name: str = "detector") -> dict:
+                  name: str = "detector", dataset_content_sha256: str | None = None) -> dict:
     models_dir = Path(models_dir)
     path = models_dir / f"{name}.onnx"
     h, w = model.cfg.input_hw
@@ -76,7 +83,8 @@ def ship_detector(model: MobileNetSSD, models_dir: str | Path, *, dataset_sha256
                     input_shape=(1, model.cfg.in_channels, h, w), mean=[DETECTOR_MEAN],
                     std=[DETECTOR_STD], dataset_sha256=dataset_sha256,
                     test_metrics=ex.clean_metrics(test_metrics),
-                    extra_metadata=detector_metadata(model))
+                    extra_metadata=detector_metadata(model)
+                    | content_metadata(dataset_content_sha256))
     frame = synthetic_frame(h, w) if fixture_frame is None else fixture_frame
     x = frame_to_input(frame, DETECTOR_MEAN, DETECTOR_STD)
     shapes = ex.write_fixtures(model, name, x, models_dir / "fixtures", ex.DETECTOR_OUTPUTS)

@@ -273,9 +273,13 @@ def train(args: argparse.Namespace) -> dict:
                  test["mAP@0.5"], test["in_lane_40m_recall"], test["in_lane_40m_precision"],
                  test["in_lane_40m_gt"])
     rows = csvlog.read()
+    # The boxes are part of the detector's data: a re-labelled dataset is a different one.
+    content_sha = D.combine_sha256(ds.content_sha256,
+                                   D.sha256_file(Path(args.data) / "detections.json"))
     result = {"model": "detector", "parameters": n_params, "anchors": len(model.anchors),
               "width_mult": args.width_mult, "dataset": str(args.data),
               "dataset_sha256": ds.labels_sha256,
+              "dataset_content_sha256": content_sha,
               "frames": {"train": int(len(tr)), "val": int(len(va)), "test": int(len(te))},
               "epochs_run": len(rows), "stopped": stopped, "train_time_s": timer.elapsed(),
               "mean_epoch_s": float(np.mean([float(r["epoch_s"]) for r in rows])) if rows else None,
@@ -289,7 +293,8 @@ def train(args: argparse.Namespace) -> dict:
                 "in_lane_40m_gt", "score_threshold", "n_frames")
         metrics = {k: test.get(k) for k in keep} | {"epochs": len(rows)}
         r = ship_detector(model, args.export_dir, dataset_sha256=ds.labels_sha256,
-                          test_metrics=metrics, fixture_frame=frame)
+                          test_metrics=metrics, fixture_frame=frame,
+                          dataset_content_sha256=content_sha)
         result["export"] = r
         log.info("exported %s", r["path"])
     return result

@@ -242,7 +242,8 @@ def train(args: argparse.Namespace) -> dict:
     rows = csvlog.read()
     result = {
         "model": args.model, "parameters": count_parameters(model),
-        "dataset": str(args.data), "dataset_sha256": ds.labels_sha256, "target": target,
+        "dataset": str(args.data), "dataset_sha256": ds.labels_sha256,
+        "dataset_content_sha256": ds.content_sha256, "target": target,
         "extra_train": [str(p) for p in args.extra_train],
         "frames": {"train": len(tr), "val": len(va), "test": len(te)},
         "drives": {"train": len(set(ds.drives[tr].tolist())),
@@ -266,7 +267,8 @@ def train(args: argparse.Namespace) -> dict:
         metrics = {"mse": test.get("mse"), "mae": test.get("mae"), "n": test.get("n"),
                    "per_condition": test.get("per_condition"), "epochs": len(rows)}
         r = ship_steering(model, args.model, args.export_dir, dataset_sha256=ds.labels_sha256,
-                          test_metrics=metrics, fixture_frame=frame)
+                          test_metrics=metrics, fixture_frame=frame,
+                          dataset_content_sha256=ds.content_sha256)
         result["export"] = r
         log.info("exported %s", r["path"])
     return result

@@ -21,6 +21,26 @@ def test_loads_tiny_dataset_into_uint8_tensor(tiny_dataset, tmp_path):
     assert len(ds.labels_sha256) == 64
 
 
+def test_rerendered_frames_with_identical_labels_miss_the_cache(tiny_dataset, tmp_path):
+    # The same drives rendered again with a changed renderer: labels.csv is byte-identical,
+    # the pixels are not. The cache must not hand back the old frames, and the content hash
+    # (exported as dualdrive.dataset_content_sha256) must tell the two datasets apart.
+    cache = tmp_path / "cache"
+    old = D.load_dataset(tiny_dataset, cache_dir=cache, show_progress=False)
+    rerendered = tmp_path / "rerendered"
+    shutil.copytree(tiny_dataset, rerendered)
+    frame = rerendered / old.frames[5]
+    pixels = np.array(Image.open(frame).convert("L"))
+    Image.fromarray(255 - pixels).save(frame)
+    new = D.load_dataset(rerendered, cache_dir=cache, show_progress=False)
+    assert new.labels_sha256 == old.labels_sha256
+    assert new.content_sha256 != old.content_sha256
+    assert torch.equal(new.images[5, 0], torch.from_numpy(255 - pixels))
+    assert not torch.equal(new.images[5], old.images[5])
+    assert torch.equal(new.images[6:], old.images[6:])
+    assert len(list(cache.glob("frames-*.npy"))) == 2
+
+
 def test_rgb_frames_are_converted_to_gray(tmp_path):
     from dualdrive_training.synthetic import make_tiny_dataset
 

@@ -14,7 +14,7 @@ from dualdrive_training.make_test_models import main as make_test_models
 STEERING_KEYS = {"dualdrive.task", "dualdrive.model_name", "dualdrive.input_layout",
                  "dualdrive.input_shape", "dualdrive.input_color", "dualdrive.input_resize",
                  "dualdrive.input_mean", "dualdrive.input_std", "dualdrive.dataset_sha256",
-                 "dualdrive.test_metrics"}
+                 "dualdrive.dataset_content_sha256", "dualdrive.test_metrics"}
 DETECTOR_KEYS = STEERING_KEYS | {"dualdrive.classes", "dualdrive.anchors",
                                  "dualdrive.box_coder_weights", "dualdrive.score_activation"}
 
@@ -63,6 +63,9 @@ def test_train_steering_few_steps_export_and_resume(tiny_dataset, tmp_path, mode
     meta = _check_onnx(models / f"{model}.onnx", model, ["steering"])
     assert STEERING_KEYS <= set(meta)
     assert meta["dualdrive.task"] == "steering"
+    assert meta["dualdrive.dataset_content_sha256"] == m["dataset_content_sha256"]
+    assert len(m["dataset_content_sha256"]) == 64
+    assert m["dataset_content_sha256"] != m["dataset_sha256"]
     assert json.loads(meta["dualdrive.test_metrics"])["mse"] == pytest.approx(m["test"]["mse"])
     _parity(models, model, ["steering"])
     # resume: one more epoch continues the log
@@ -105,6 +108,8 @@ def test_train_detector_few_steps_and_export(tiny_dataset, tmp_path):
     assert train_detector.main(argv) == 0
     meta = _check_onnx(models / "detector.onnx", "detector", ["cls_logits", "bbox_regression"])
     assert DETECTOR_KEYS <= set(meta)
+    detector_metrics = json.loads((out / "metrics.json").read_text())
+    assert meta["dualdrive.dataset_content_sha256"] == detector_metrics["dataset_content_sha256"]
     assert meta["dualdrive.classes"] == "background,car,truck"
     assert meta["dualdrive.box_coder_weights"] == "10,10,5,5"
     assert meta["dualdrive.score_activation"] == "softmax"
