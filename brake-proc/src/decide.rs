@@ -2,7 +2,10 @@
 //!
 //! * `paper`: the in-lane vehicle with the highest confidence is the nearest (bigger boxes get
 //!   higher confidence); when that confidence is at least `paper_threshold` it is "too close":
-//!   brake 1, else 0.
+//!   brake 1, else 0. Once braking, the brake stays on while that confidence is at least
+//!   `paper_release` (hysteresis; `paper_release = paper_threshold` is the paper's rule as
+//!   published): a lead car's score flickers around the threshold while it brakes ahead, and
+//!   every release had the throttle accelerate the car back into it.
 //! * `geometric`: the nearest in-lane vehicle by estimated distance (see [`crate::geometry`]),
 //!   tracked over time for its time to collision (see [`crate::ttc`]). Two graded levels, the
 //!   brake is the larger:
@@ -23,6 +26,8 @@ use crate::ttc::{TrackState, Tracker};
 pub struct DecisionConfig {
     pub mode: BrakeMode,
     pub paper_threshold: f32,
+    /// Paper mode: once braking, keep braking while the confidence is at least this.
+    pub paper_release: f32,
     pub min_gap_m: f32,
     pub headway_full_s: f32,
     pub headway_start_s: f32,
@@ -36,6 +41,7 @@ impl Default for DecisionConfig {
         Self {
             mode: BrakeMode::Geometric,
             paper_threshold: 0.8,
+            paper_release: 0.5,
             min_gap_m: 3.0,
             headway_full_s: 0.5,
             headway_start_s: 1.5,
@@ -128,6 +134,8 @@ pub struct Decider {
     held: Option<(f64, f32)>,
     /// When braking brought the car to a stop (world time).
     standstill_since: Option<f64>,
+    /// Paper mode: the last frame braked by the paper rule (its release threshold applies).
+    paper_braking: bool,
 }
 
 impl Decider {
@@ -139,6 +147,7 @@ impl Decider {
             hold_s: DEFAULT_HOLD_S,
             held: None,
             standstill_since: None,
+            paper_braking: false,
         }
     }
 
@@ -242,10 +251,17 @@ impl Decider {
         };
         match self.config.mode {
             BrakeMode::Paper => {
+                let threshold = if self.paper_braking {
+                    self.config.paper_release.min(self.config.paper_threshold)
+                } else {
+                    self.config.paper_threshold
+                };
+                self.paper_braking = false;
                 if let Some(best) = most_confident {
                     decision.confidence = best.score;
-                    if best.score >= self.config.paper_threshold {
+                    if best.score >= threshold {
                         decision.brake = 1.0;
+                        self.paper_braking = true;
                     }
                 }
             }
@@ -407,14 +423,28 @@ mod tests {
         assert_eq!(decision.confidence, 0.9);
         assert_eq!(decision.in_lane, 1);
 
+        // Braking continues while the car is seen with at least the release confidence...
         let unsure = car_at(&cam, 10.0, 0.6);
-        assert_eq!(d.decide(&[unsure], &cam, 0.1, 15.0).brake, 0.0);
+        assert_eq!(d.decide(&[unsure], &cam, 0.1, 15.0).brake, 1.0);
+        // ... and ends under it (or when it is gone); then 0.6 does not start braking again.
+        let faint = car_at(&cam, 10.0, 0.45);
+        assert_eq!(d.decide(&[faint], &cam, 0.2, 15.0).brake, 0.0);
+        assert_eq!(d.decide(&[unsure], &cam, 0.3, 15.0).brake, 0.0);
+        assert_eq!(d.decide(&[confident], &cam, 0.4, 15.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 0.5, 15.0).brake, 0.0);
+        assert_eq!(d.decide(&[unsure], &cam, 0.6, 15.0).brake, 0.0);
+
+        // The paper's rule as published: no hysteresis.
+        let mut published = decider(BrakeMode::Paper).with_hold(0.0);
+        published.config.paper_release = published.config.paper_threshold;
+        assert_eq!(published.decide(&[confident], &cam, 0.0, 15.0).brake, 1.0);
+        assert_eq!(published.decide(&[unsure], &cam, 0.1, 15.0).brake, 0.0);
 
         // A confident car in the next lane does not count.
         let mut beside = car_at(&cam, 10.0, 0.95);
         beside.bbox.x1 -= 0.45;
         beside.bbox.x2 -= 0.45;
-        let decision = d.decide(&[beside], &cam, 0.2, 15.0);
+        let decision = d.decide(&[beside], &cam, 0.7, 15.0);
         assert_eq!(
             (decision.brake, decision.in_lane, decision.detections),
             (0.0, 0, 1)

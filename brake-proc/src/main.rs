@@ -76,6 +76,12 @@ struct Args {
     #[arg(long, default_value_t = 0.8)]
     paper_threshold: f32,
 
+    /// Paper mode: once braking, keep braking while the most confident in-lane vehicle scores
+    /// at least this (hysteresis against a flickering score; set it equal to
+    /// --paper-threshold for the paper's rule without hysteresis). At most --paper-threshold.
+    #[arg(long, default_value_t = 0.5)]
+    paper_release: f32,
+
     /// Lane region: y of the top edge (normalised, 0 = top of the image).
     #[arg(long, default_value_t = 0.45)]
     lane_top_y: f32,
@@ -248,6 +254,13 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
     in_unit("score-threshold", args.score_threshold)?;
     in_unit("nms-iou", args.nms_iou)?;
     in_unit("paper-threshold", args.paper_threshold)?;
+    in_unit("paper-release", args.paper_release)?;
+    anyhow::ensure!(
+        args.paper_release <= args.paper_threshold,
+        "--paper-release is {}, expected at most --paper-threshold ({})",
+        args.paper_release,
+        args.paper_threshold
+    );
     let positive = |name: &str, v: f32| -> Result<()> {
         anyhow::ensure!(
             v.is_finite() && v > 0.0,
@@ -318,6 +331,7 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
     let decision = DecisionConfig {
         mode: args.brake_mode.into(),
         paper_threshold: args.paper_threshold,
+        paper_release: args.paper_release,
         min_gap_m: args.min_gap_m,
         headway_full_s: args.headway_full_s,
         headway_start_s: args.headway_start_s,
@@ -846,6 +860,16 @@ mod tests {
             .contains("min-gap-m"));
         let args = Args::try_parse_from(["brake-proc", "--lane-bottom-x", "0.0,1.0"]).unwrap();
         assert_eq!(check_args(&args).unwrap().0.bottom_right_x, 1.0);
+        assert_eq!(
+            (decision.paper_threshold, decision.paper_release),
+            (0.8, 0.5)
+        );
+        let args = Args::try_parse_from(["brake-proc", "--paper-release", "0.9"]).unwrap();
+        let err = check_args(&args).unwrap_err().to_string();
+        assert!(
+            err.contains("--paper-release is 0.9") && err.contains("--paper-threshold (0.8)"),
+            "{err}"
+        );
         let args = Args::parse_from([
             "brake-proc",
             "--camera-pitch-deg",

@@ -242,10 +242,7 @@ fn replace_one_channel_expansion(
     let expanded = format!("{out}.dualdrive_expand");
     let shape = format!("{out}.dualdrive_expand_shape");
     let names_taken = graph.initializer.iter().any(|t| t.name == shape)
-        || graph
-            .node
-            .iter()
-            .any(|n| n.output.iter().any(|o| *o == expanded));
+        || graph.node.iter().any(|n| n.output.contains(&expanded));
     if names_taken {
         return None;
     }
@@ -525,7 +522,7 @@ mod tests {
             assert_eq!(a.len(), 6 * 10 * 14);
             let diff = crate::max_abs_diff(&a, &b);
             assert!(diff <= 1e-6, "bias {bias:?}: max |diff| {diff}");
-            assert!(a.iter().any(|v| *v > 0.0) && a.iter().any(|v| *v == 0.0));
+            assert!(a.iter().any(|v| *v > 0.0) && a.contains(&0.0));
         }
     }
 
