@@ -319,7 +319,12 @@ impl Runner {
                 dir.display()
             );
         }
-        Ok(results::read_session(s, dir, wall)?)
+        let mut result = results::read_session(s, dir, wall)?;
+        match results::interventions_at_corners(&trace) {
+            Ok(n) => result.interventions_at_corners = Some(n),
+            Err(e) => tracing::warn!("{}: interventions not classed by corner: {e}", s.name()),
+        }
+        Ok(result)
     }
 }
 

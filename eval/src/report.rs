@@ -140,19 +140,49 @@ pub fn table_iv(results: &[SessionResult]) -> String {
     }
     let _ = writeln!(md, "{mean}");
     md.push('\n');
+    let classed: Vec<&&SessionResult> = rows
+        .iter()
+        .filter(|r| r.interventions_at_corners.is_some())
+        .collect();
+    if !classed.is_empty() {
+        for road in ["city", "highway"] {
+            let of_road: Vec<&&&SessionResult> = classed
+                .iter()
+                .filter(|r| r.scene.starts_with(road))
+                .collect();
+            let total: u64 = of_road.iter().map(|r| r.interventions).sum();
+            let corners: u64 = of_road
+                .iter()
+                .filter_map(|r| r.interventions_at_corners)
+                .sum();
+            if !of_road.is_empty() {
+                let _ = writeln!(
+                    md,
+                    "- {road}: {corners} of {total} interventions began within {:.0} s after a corner (road curvature ≥ {} 1/m over the next 20 m, radius ≤ {:.0} m)",
+                    crate::results::CORNER_WINDOW_S,
+                    crate::results::CORNER_CURVATURE_1PM,
+                    1.0 / crate::results::CORNER_CURVATURE_1PM
+                );
+            }
+        }
+        md.push('\n');
+    }
     md.push_str(&details(&rows));
     md
 }
 
 fn details(rows: &[&SessionResult]) -> String {
     let mut md = String::from(
-        "| session | world s | distance m | mean speed m/s | mean \\|offset\\| m | p95 \\|offset\\| m | collisions | brake events needed / false | frame→key p50 / p99 ms | wall s |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| session | world s | distance m | mean speed m/s | mean \\|offset\\| m | p95 \\|offset\\| m | collisions | interventions at corners | brake events needed / false | frame→key p50 / p99 ms | wall s |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
+        let corners = r
+            .interventions_at_corners
+            .map_or("–".to_string(), |n| format!("{n} of {}", r.interventions));
         let _ = writeln!(
             md,
-            "| {} | {:.0} | {:.0} | {:.1} | {:.3} | {:.3} | {} | {} / {} | {:.1} / {:.1} | {:.0} |",
+            "| {} | {:.0} | {:.0} | {:.1} | {:.3} | {:.3} | {} | {corners} | {} / {} | {:.1} / {:.1} | {:.0} |",
             r.session,
             r.world_seconds,
             r.distance_m,
@@ -200,12 +230,12 @@ pub fn braking_table(results: &[SessionResult]) -> String {
 /// One CSV row per session (header first).
 pub fn csv(results: &[SessionResult]) -> String {
     let mut out = String::from(
-        "session,kind,scene,scenario,model,brake_mode,seed,target_speed_mps,world_seconds,interventions,autonomy_pct,collisions,brake_events_needed,brake_events_false,mean_abs_offset_m,p95_abs_offset_m,mean_speed_mps,distance_m,lockstep_timeouts,frame_to_key_p50_us,frame_to_key_p99_us,wall_seconds\n",
+        "session,kind,scene,scenario,model,brake_mode,seed,target_speed_mps,world_seconds,interventions,autonomy_pct,collisions,brake_events_needed,brake_events_false,mean_abs_offset_m,p95_abs_offset_m,mean_speed_mps,distance_m,lockstep_timeouts,interventions_at_corners,frame_to_key_p50_us,frame_to_key_p99_us,wall_seconds\n",
     );
     for r in results {
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{:.3},{},{:.3},{},{},{},{:.4},{:.4},{:.3},{:.1},{},{:.0},{:.0},{:.1}",
+            "{},{},{},{},{},{},{},{},{:.3},{},{:.3},{},{},{},{:.4},{:.4},{:.3},{:.1},{},{},{:.0},{:.0},{:.1}",
             r.session,
             r.kind,
             r.scene,
@@ -225,6 +255,8 @@ pub fn csv(results: &[SessionResult]) -> String {
             r.mean_speed_mps,
             r.distance_m,
             r.lockstep_timeouts,
+            r.interventions_at_corners
+                .map_or(String::new(), |n| n.to_string()),
             r.frame_to_key_p50_us,
             r.frame_to_key_p99_us,
             r.wall_seconds

@@ -54,6 +54,9 @@ pub struct SessionResult {
     pub mean_speed_mps: f64,
     pub distance_m: f64,
     pub lockstep_timeouts: u64,
+    /// Interventions that began within [`CORNER_WINDOW_S`] after the road ahead curved at
+    /// least [`CORNER_CURVATURE_1PM`] (from the trace; `None` when the trace lacks curvature).
+    pub interventions_at_corners: Option<u64>,
     /// Actuator: capture → key decision, µs.
     pub frame_to_key_p50_us: f64,
     pub frame_to_key_p99_us: f64,
@@ -112,6 +115,7 @@ pub(crate) fn sample(scene: &str, model: &str, interventions: u64, autonomy: f64
         mean_speed_mps: 12.0,
         distance_m: 3600.0,
         lockstep_timeouts: 0,
+        interventions_at_corners: None,
         frame_to_key_p50_us: 4000.0,
         frame_to_key_p99_us: 8000.0,
         wall_seconds: 40.0,
@@ -159,10 +163,86 @@ pub fn read_session(
         mean_speed_mps: n("mean_speed_mps")?,
         distance_m: n("distance_m")?,
         lockstep_timeouts: n("lockstep_timeouts")? as u64,
+        interventions_at_corners: None,
         frame_to_key_p50_us: lat("p50")?,
         frame_to_key_p99_us: lat("p99")?,
         wall_seconds,
     })
+}
+
+/// A corner: the mean curvature of the next 20 m of road (the trace's `curvature_1pm`) at least
+/// this, i.e. a radius of 33 m or less (the city's corners have 13-18 m radii; the highway's
+/// curves stay under 0.01).
+pub const CORNER_CURVATURE_1PM: f64 = 0.03;
+/// An intervention counts as "at a corner" when the road curved that much within this long
+/// before it.
+pub const CORNER_WINDOW_S: f64 = 3.0;
+
+/// The trace's columns by name, as numbers per row.
+fn trace_columns(path: &Path, names: &[&str]) -> Result<Vec<Vec<f64>>, ResultError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ResultError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let mut lines = text.lines().enumerate();
+    let header = lines.next().map(|(_, h)| h).unwrap_or("");
+    let cols: Vec<&str> = header.split(',').collect();
+    let index: Vec<usize> = names
+        .iter()
+        .map(|name| {
+            cols.iter()
+                .position(|c| c == name)
+                .ok_or_else(|| ResultError::Trace {
+                    path: path.to_path_buf(),
+                    line: 1,
+                    detail: format!("header has no column {name:?}"),
+                })
+        })
+        .collect::<Result<_, _>>()?;
+    let mut out = Vec::new();
+    for (i, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(',').collect();
+        let row = index
+            .iter()
+            .map(|&c| {
+                fields
+                    .get(c)
+                    .and_then(|f| f.parse::<f64>().ok())
+                    .ok_or_else(|| ResultError::Trace {
+                        path: path.to_path_buf(),
+                        line: i + 1,
+                        detail: format!("column {} is not a number: {line:?}", c + 1),
+                    })
+            })
+            .collect::<Result<Vec<f64>, _>>()?;
+        out.push(row);
+    }
+    Ok(out)
+}
+
+/// How many of the trace's interventions began at a corner (see [`CORNER_CURVATURE_1PM`]).
+pub fn interventions_at_corners(path: &Path) -> Result<u64, ResultError> {
+    let rows = trace_columns(path, &["time_s", "interventions", "curvature_1pm"])?;
+    let mut at_corners = 0;
+    let mut previous = 0.0;
+    for (i, row) in rows.iter().enumerate() {
+        let (t, count) = (row[0], row[1]);
+        if count > previous {
+            let curved = rows[..=i]
+                .iter()
+                .rev()
+                .take_while(|r| r[0] >= t - CORNER_WINDOW_S)
+                .any(|r| r[2].abs() >= CORNER_CURVATURE_1PM);
+            if curved {
+                at_corners += (count - previous) as u64;
+            }
+        }
+        previous = count;
+    }
+    Ok(at_corners)
 }
 
 /// Time (s) and lateral offset (m) of every tick of a session's trace.
@@ -273,6 +353,39 @@ mod tests {
             .expect_err("missing file")
             .to_string();
         assert!(msg.contains("actuator-summary.json"), "{msg}");
+    }
+
+    #[test]
+    fn interventions_are_classed_by_the_curvature_before_them() {
+        let d = scratch("corners");
+        let p = d.join("trace.csv");
+        // 10 Hz: a corner (0.06 1/m) from 1.0 s to 1.5 s; interventions at 2.0 s (0.5 s after
+        // the corner: counts), at 6.0 s (4.5 s after: does not) and two at once at 8.0 s on a
+        // straight.
+        let mut text = String::from("tick,time_s,interventions,collisions,curvature_1pm\n");
+        for i in 0..100 {
+            let t = i as f64 * 0.1;
+            let k = if (1.0..=1.5).contains(&t) {
+                -0.06
+            } else {
+                0.002
+            };
+            let n = match t {
+                t if t >= 7.95 => 4,
+                t if t >= 5.95 => 2,
+                t if t >= 1.95 => 1,
+                _ => 0,
+            };
+            text.push_str(&format!("{i},{t:.3},{n},0,{k}\n"));
+        }
+        std::fs::write(&p, text).expect("write");
+        assert_eq!(interventions_at_corners(&p).expect("trace"), 1);
+        // An older trace without the column: a clear error, never a guess.
+        std::fs::write(&p, "tick,time_s,interventions\n1,0.1,0\n").expect("write");
+        let msg = interventions_at_corners(&p)
+            .expect_err("no column")
+            .to_string();
+        assert!(msg.contains("curvature_1pm"), "{msg}");
     }
 
     #[test]

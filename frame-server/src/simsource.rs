@@ -78,7 +78,7 @@ const NEEDED_GAP_M: f32 = 6.0;
 /// Space duty above this counts as braking.
 const BRAKING_DUTY: f32 = 0.05;
 
-const TRACE_HEADER: &str = "tick,time_s,lateral_offset_m,heading_error_rad,speed_mps,wheel,w,a,s,d,space,takeover,lead_gap_m,lead_speed_mps,expert_brake,interventions,collisions\n";
+const TRACE_HEADER: &str = "tick,time_s,lateral_offset_m,heading_error_rad,speed_mps,wheel,w,a,s,d,space,takeover,lead_gap_m,lead_speed_mps,expert_brake,interventions,collisions,curvature_1pm\n";
 
 /// Brake events split by the world's ground truth.
 #[derive(Debug, Default, Clone, Copy)]
@@ -383,7 +383,7 @@ impl SimSource {
             let (_, _, expert_brake) = self.world.expert_controls();
             let (gap, lead_v) = lead.unwrap_or((f32::NAN, f32::NAN));
             let row = format!(
-                "{},{:.4},{:.4},{:.5},{:.3},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{:.2},{:.2},{:.3},{},{}\n",
+                "{},{:.4},{:.4},{:.5},{:.3},{:.4},{:.3},{:.3},{:.3},{:.3},{:.3},{},{:.2},{:.2},{:.3},{},{},{:.5}\n",
                 gt.tick,
                 gt.time_s,
                 gt.lateral_offset_m,
@@ -401,6 +401,7 @@ impl SimSource {
                 expert_brake,
                 stats.interventions,
                 stats.collisions,
+                gt.curvature_1pm,
             );
             if let Err(e) = w.write_all(row.as_bytes()) {
                 tracing::error!(
