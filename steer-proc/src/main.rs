@@ -37,13 +37,21 @@ struct Args {
     #[arg(long, value_enum, default_value_t = Plan::Plain)]
     plan: Plan,
 
-    /// Also run the model on the horizontally mirrored frame and publish (angle − angle of the
-    /// mirror) / 2: a steering model must turn the mirror image the other way, and averaging the
-    /// two cancels its left/right bias (on the held-out test drives the mean squared error falls
-    /// 0.00076 → 0.00069 for PilotNet and 0.00144 → 0.00112 for the modified model). Costs a
-    /// second inference per frame.
-    /// (Environment: DUALDRIVE_STEER_MIRROR_AVERAGE=1 / true turns it on.)
-    #[arg(long, env = "DUALDRIVE_STEER_MIRROR_AVERAGE", value_parser = clap::builder::FalseyValueParser::new())]
+    /// Mirror averaging (on by default): also run the model on the horizontally mirrored frame
+    /// and publish (angle − angle of the mirror) / 2. A steering model must turn the mirror image
+    /// the other way; averaging the two cancels its left/right bias (held-out test drives: mean
+    /// squared error 0.00066 → 0.00059 for PilotNet, 0.00102 → 0.00087 for the modified model;
+    /// closed loop, Table IV: 19 → 15 and 14 → 12 interventions). Costs a second inference per
+    /// frame. `--mirror-average false` (or DUALDRIVE_STEER_MIRROR_AVERAGE=0) runs the model once.
+    #[arg(
+        long,
+        env = "DUALDRIVE_STEER_MIRROR_AVERAGE",
+        default_value_t = true,
+        action = clap::ArgAction::Set,
+        num_args = 0..=1,
+        default_missing_value = "true",
+        value_parser = clap::builder::FalseyValueParser::new()
+    )]
     mirror_average: bool,
 
     /// Name of this process's iceoryx2 node.
@@ -328,21 +336,20 @@ mod tests {
     }
 
     #[test]
-    fn mirror_averaging_is_a_flag_or_an_environment_switch() {
-        let on = Args::try_parse_from(["steer-proc", "--mirror-average"]).unwrap();
-        assert!(on.mirror_average);
-        let parser = clap::builder::FalseyValueParser::new();
-        let cmd = clap::Command::new("x");
-        for (text, want) in [("1", true), ("true", true), ("0", false), ("false", false)] {
-            let v = clap::builder::TypedValueParser::parse_ref(
-                &parser,
-                &cmd,
-                None,
-                std::ffi::OsStr::new(text),
-            )
-            .unwrap();
-            assert_eq!(v, want, "{text}");
+    fn mirror_averaging_is_on_by_default_and_can_be_turned_off() {
+        let parse = |args: &[&str]| {
+            let mut argv = vec!["steer-proc"];
+            argv.extend_from_slice(args);
+            Args::try_parse_from(argv).unwrap().mirror_average
+        };
+        if std::env::var_os("DUALDRIVE_STEER_MIRROR_AVERAGE").is_none() {
+            assert!(parse(&[]), "on by default");
         }
+        assert!(parse(&["--mirror-average"]));
+        assert!(parse(&["--mirror-average", "true"]));
+        assert!(!parse(&["--mirror-average", "false"]));
+        assert!(!parse(&["--mirror-average", "0"]));
+        assert!(!parse(&["--mirror-average=false"]));
     }
 
     #[test]
