@@ -134,7 +134,7 @@ pub struct Decider {
     held: Option<(f64, f32)>,
     /// When braking brought the car to a stop (world time).
     standstill_since: Option<f64>,
-    /// Paper mode: the last frame braked by the paper rule (its release threshold applies).
+    /// Paper mode: the last frame's brake was on (held or not): its release threshold applies.
     paper_braking: bool,
 }
 
@@ -185,11 +185,14 @@ impl Decider {
         }
     }
 
-    /// The frame's level, or the held one while the hold lasts (whichever is higher).
+    /// The frame's level, or the held one while the hold lasts (whichever is higher). A
+    /// frame that reaches the held level again restarts the hold: the hold counts from the
+    /// last frame that braked that hard, not the first (it had expired 0.4 s into any
+    /// continuous braking, so one missed frame then released the brake).
     fn hold(&mut self, time_s: f64, level: f32) -> f32 {
         if let Some((t, l)) = self.held {
             let fresh = time_s >= t && time_s - t < f64::from(self.hold_s);
-            if fresh && l >= level {
+            if fresh && l > level {
                 return l;
             }
         }
@@ -256,12 +259,10 @@ impl Decider {
                 } else {
                     self.config.paper_threshold
                 };
-                self.paper_braking = false;
                 if let Some(best) = most_confident {
                     decision.confidence = best.score;
                     if best.score >= threshold {
                         decision.brake = 1.0;
-                        self.paper_braking = true;
                     }
                 }
             }
@@ -282,6 +283,11 @@ impl Decider {
         }
         decision.brake = self.hold(time_s, decision.brake);
         decision.brake = self.standstill(time_s, speed_mps, decision.brake, track.distance_m);
+        // The release threshold applies while the brake is on, also when the hold bridged a
+        // frame that missed the car: one dropped detection at 13 m from a stopped car had reset
+        // the hysteresis, the car's next scores (0.5-0.7) were under the start threshold, and the
+        // throttle drove it into the car (eval, highway lead vehicle stops, session 6).
+        self.paper_braking = decision.brake > 0.0;
         decision
     }
 }
@@ -373,6 +379,21 @@ mod tests {
     }
 
     #[test]
+    fn the_hold_counts_from_the_last_braking_frame_not_the_first() {
+        let cam = camera();
+        let mut d = decider(BrakeMode::Paper).with_hold(0.4);
+        let confident = car_at(&cam, 10.0, 0.9);
+        // Braking continuously for 1 s at 30 fps, then one frame misses the car.
+        for k in 0..30 {
+            let t = k as f64 / 30.0;
+            assert_eq!(d.decide(&[confident], &cam, t, 15.0).brake, 1.0);
+        }
+        assert_eq!(d.decide(&[], &cam, 1.0, 15.0).brake, 1.0, "one miss");
+        assert_eq!(d.decide(&[], &cam, 1.3, 15.0).brake, 1.0, "within the hold");
+        assert_eq!(d.decide(&[], &cam, 1.4, 15.0).brake, 0.0, "past the hold");
+    }
+
+    #[test]
     fn a_car_stopped_by_braking_waits_until_the_vehicle_ahead_drives_off() {
         let cam = camera();
         let mut d = decider(BrakeMode::Geometric).with_hold(0.0);
@@ -449,6 +470,30 @@ mod tests {
             (decision.brake, decision.in_lane, decision.detections),
             (0.0, 0, 1)
         );
+    }
+
+    #[test]
+    fn paper_mode_keeps_its_release_threshold_across_a_held_missed_frame() {
+        let cam = camera();
+        // With the default hold (0.4 s): one frame without the car ahead is bridged, and the
+        // car's lower scores after it (>= release, < start) keep the brake on.
+        let mut d = decider(BrakeMode::Paper);
+        let confident = car_at(&cam, 15.0, 0.9);
+        let unsure = car_at(&cam, 13.0, 0.6);
+        assert_eq!(d.decide(&[confident], &cam, 0.0, 10.0).brake, 1.0);
+        assert_eq!(d.decide(&[], &cam, 0.1, 10.0).brake, 1.0, "held");
+        for k in 2..12 {
+            let t = 0.1 * k as f64;
+            assert_eq!(
+                d.decide(&[unsure], &cam, t, 10.0).brake,
+                1.0,
+                "t = {t:.1} s"
+            );
+        }
+        // Once released (past the hold, nothing seen), the start threshold applies again.
+        assert_eq!(d.decide(&[], &cam, 1.2, 10.0).brake, 1.0, "held");
+        assert_eq!(d.decide(&[], &cam, 1.7, 10.0).brake, 0.0);
+        assert_eq!(d.decide(&[unsure], &cam, 1.8, 10.0).brake, 0.0);
     }
 
     #[test]

@@ -45,6 +45,9 @@ const M_JUNCTION: u8 = ATTR_FLAG | 2;
 const M_FACADE: u8 = ATTR_FLAG | 3;
 /// Cross-street road (its s is its own, not the loop's).
 const M_STUB: u8 = ATTR_FLAG | 4;
+/// The loop's road inside a crossing where it turns (a corner): junction asphalt with the
+/// lane markings continued as dashed guide lines (`Junction::guided`).
+const M_GUIDED: u8 = ATTR_FLAG | 5;
 
 /// How a condition looks.
 #[derive(Debug, Clone, Copy)]
@@ -606,12 +609,17 @@ impl Renderer {
                             albedo = mul3(albedo, 0.7);
                         }
                     }
-                    M_ROAD | M_JUNCTION | M_STUB => {
+                    M_ROAD | M_JUNCTION | M_GUIDED | M_STUB => {
                         let a = self.g.attr[i];
                         // Ground footprint of the pixel (metres) and its inverse, without a divide.
                         let foot = z * self.inv_fx;
+                        let ground = match mat {
+                            M_JUNCTION => Ground::Crossing,
+                            M_GUIDED => Ground::GuidedCrossing,
+                            _ => Ground::Road,
+                        };
                         let (alb, puddle) =
-                            road_albedo(&self.section, mat == M_JUNCTION, a[0], a[1], foot, look);
+                            road_albedo(&self.section, ground, a[0], a[1], foot, look);
                         albedo = alb;
                         if look.rain {
                             // Wet asphalt mirrors the sky at grazing angles; puddles are mirrors.
@@ -670,7 +678,7 @@ impl Renderer {
                             M_BODY | M_GLASS | M_FLAT | M_SHADOW if !self.lamps.is_empty() => {
                                 self.lamp_light(pose, xc, yc, z)
                             }
-                            M_JUNCTION | M_STUB => 0.12,
+                            M_JUNCTION | M_GUIDED | M_STUB => 0.12,
                             _ => 0.04,
                         };
                     }
@@ -792,7 +800,7 @@ impl Renderer {
                     }
                     let j = (py * w + x) as usize;
                     let m = (self.g.mc[j] & 0xff) as u8;
-                    if m != M_ROAD && m != M_JUNCTION {
+                    if m != M_ROAD && m != M_JUNCTION && m != M_GUIDED {
                         continue;
                     }
                     let f = (1.0 - k as f32 / len as f32) * if look.night { 0.35 } else { 0.12 };
@@ -905,18 +913,36 @@ fn mul3(a: [f32; 3], k: f32) -> [f32; 3] {
     [a[0] * k, a[1] * k, a[2] * k]
 }
 
+/// Which kind of road surface a pixel of the loop's road lies on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Ground {
+    /// The loop's road with its section (`s` along the loop).
+    Road,
+    /// Inside a crossing: plain asphalt, a zebra at the entry (`s` from the crossing's start).
+    Crossing,
+    /// Inside a crossing where the loop turns: as `Crossing`, and the lane markings go on as
+    /// dashed guide lines along the turn.
+    GuidedCrossing,
+}
+
+/// Guide lines through a turning crossing: dash length and period (metres), after the zebra.
+const GUIDE_DASH: (f32, f32) = (1.5, 3.0);
+/// Where the guide lines begin (`s` from the crossing's start): past the zebra (1..4 m).
+const GUIDE_FROM_S: f32 = 5.0;
+
 /// Ground albedo of the road at Frenet (s, d), with box-filtered lines so that distant
 /// markings fade instead of flickering. Returns (albedo, is_puddle).
 #[inline]
 fn road_albedo(
     sec: &Section,
-    junction: bool,
+    ground: Ground,
     s: f32,
     d: f32,
     foot: f32,
     look: Look,
 ) -> ([f32; 3], bool) {
     let cell = sec.cell(d);
+    let junction = ground != Ground::Road;
     let surface = if junction {
         Surface::Asphalt
     } else {
@@ -966,7 +992,9 @@ fn road_albedo(
         if (1.0..4.0).contains(&s) && d.abs() < 3.4 && frac(d) < 0.5 {
             c = lerp3(c, [215.0, 215.0, 210.0], 0.9 * paint);
         }
-        return (c, false);
+        if ground == Ground::Crossing || s < GUIDE_FROM_S {
+            return (c, false);
+        }
     }
     let mi = sec.nearest[cell];
     if let Some(m) = sec.markings.get(mi as usize) {
@@ -977,9 +1005,14 @@ fn road_albedo(
         let inv_fw = 1.0 / fw;
         let cover = clamp01((half + 0.5 * fw - dist) * inv_fw).min(clamp01(2.0 * half * inv_fw));
         if cover > 0.0 {
-            let on = match m.dash {
-                None => true,
-                Some((len, period)) => frac(s * sec.inv_period[mi as usize]) * period < len,
+            let on = if junction {
+                let (len, period) = GUIDE_DASH;
+                frac(s * (1.0 / period)) * period < len
+            } else {
+                match m.dash {
+                    None => true,
+                    Some((len, period)) => frac(s * sec.inv_period[mi as usize]) * period < len,
+                }
             };
             if on {
                 let paintc = if m.yellow {
@@ -1106,7 +1139,8 @@ impl SceneBuilder {
             let (mat, sa, sb) = match junction {
                 Some(j) => {
                     let r0 = road.s_dist(j.s0, a) as f32;
-                    (M_JUNCTION, r0, r0 + (b - a) as f32)
+                    let mat = if j.guided { M_GUIDED } else { M_JUNCTION };
+                    (mat, r0, r0 + (b - a) as f32)
                 }
                 None => (
                     M_ROAD,
@@ -1875,6 +1909,89 @@ mod tests {
         8499089265348913525,
         2615812107479421153,
     ];
+
+    /// The frame and renderer of an empty city-day-sunny road with the ego 3 m before the
+    /// first crossing that is (or is not) a turning one.
+    fn before_crossing(guided: bool) -> (Renderer, Vec<u8>) {
+        let cfg = WorldConfig::new(7, "city-day-sunny".parse().expect("condition"));
+        let road = RoadNet::generate(cfg.condition.road, cfg.seed);
+        let j = road
+            .junctions
+            .iter()
+            .find(|j| j.guided == guided)
+            .expect("a crossing of that kind");
+        let lane = road.lanes[road.ego_lane];
+        let ego = Ego::new(road.wrap(j.s0 - 3.0), lane.d as f64, 6.0, 7.0);
+        let mut traffic = Traffic::new(&road, cfg.seed, 0.0, crate::Scenario::Free, 7.0, 5.0);
+        traffic.vehicles.clear();
+        let mut r = Renderer::new(&cfg);
+        let mut out = vec![0u8; cfg.camera.frame_bytes()];
+        r.render(&cfg, &road, &traffic, &ego, 0.0, 0, &mut out);
+        (r, out)
+    }
+
+    /// (s, d) of the pixels of `mat` that are painted (much brighter than the asphalt's
+    /// median there), and how many pixels of `mat` there are past the zebra.
+    fn painted(r: &Renderer, out: &[u8], mat: u8) -> (Vec<[f32; 2]>, usize) {
+        let idx: Vec<usize> = (0..out.len())
+            .filter(|&i| (r.g.mc[i] & 0xff) as u8 == mat && r.g.attr[i][0] >= GUIDE_FROM_S)
+            .collect();
+        let mut gray: Vec<u8> = idx.iter().map(|&i| out[i]).collect();
+        gray.sort_unstable();
+        let median = gray.get(gray.len() / 2).copied().unwrap_or(0) as i32;
+        let paint = idx
+            .iter()
+            .filter(|&&i| out[i] as i32 > median + 50)
+            .map(|&i| r.g.attr[i])
+            .collect();
+        (paint, idx.len())
+    }
+
+    #[test]
+    fn turning_crossings_carry_dashed_guide_lines_and_straight_ones_do_not() {
+        let (r, out) = before_crossing(true);
+        let (paint, seen) = painted(&r, &out, M_GUIDED);
+        eprintln!("turning crossing: {} painted of {seen} px", paint.len());
+        assert!(
+            seen > 500,
+            "the turning crossing is barely in view: {seen} px"
+        );
+        assert!(
+            paint.len() > 25,
+            "no guide lines in the turning crossing: {} px",
+            paint.len()
+        );
+        let (len, period) = GUIDE_DASH;
+        for [s, d] in &paint {
+            // On one of the section's markings (centre line or an edge line, 0 / ±3.5 m)...
+            let off = [0.0f32, -3.5, 3.5]
+                .iter()
+                .map(|m| (d - m).abs())
+                .fold(f32::INFINITY, f32::min);
+            assert!(off < 0.4, "paint at d = {d:.2} m, {off:.2} m off a marking");
+            // ...and on a dash.
+            assert!(
+                (s / period).fract() * period < len + 0.05,
+                "paint at s = {s:.2} m, between dashes"
+            );
+        }
+        // The lines follow the turn: some paint lies well inside the turning part.
+        assert!(paint.iter().any(|p| p[0] > 10.0), "guide lines end early");
+
+        let (r, out) = before_crossing(false);
+        assert!(!r.g.mc.iter().any(|&mc| (mc & 0xff) as u8 == M_GUIDED));
+        let (paint, seen) = painted(&r, &out, M_JUNCTION);
+        eprintln!("straight crossing: {} painted of {seen} px", paint.len());
+        assert!(
+            seen > 500,
+            "the straight crossing is barely in view: {seen} px"
+        );
+        assert!(
+            paint.is_empty(),
+            "paint inside a straight crossing: {:?}",
+            &paint[..paint.len().min(5)]
+        );
+    }
 
     #[test]
     fn a_short_buffer_is_refused_not_a_panic() {

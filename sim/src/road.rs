@@ -54,7 +54,8 @@ pub struct Band {
     pub surface: Surface,
 }
 
-/// A road crossing the loop (city): drawn as stubs; the loop's markings stop inside it.
+/// A road crossing the loop (city): drawn as stubs; the loop's markings stop inside it, except as
+/// dashed guide lines where the loop turns (`guided`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Junction {
     /// The loop's `s` interval covered by the crossing.
@@ -67,6 +68,11 @@ pub struct Junction {
     pub arms: Vec<f64>,
     /// Half size of the crossing's square of plain asphalt.
     pub half: f64,
+    /// The loop turns inside this crossing (a corner): its lane markings go on through the
+    /// crossing as dashed guide lines along the turn. Without them the corner is a plain
+    /// four-way crossing and nothing in the picture says which way the road goes — a lane
+    /// follower without a route cannot know (measured: most city interventions began there).
+    pub guided: bool,
 }
 
 /// A box standing beside the road (city buildings).
@@ -580,6 +586,7 @@ impl RoadNet {
                             axis: h_in,
                             arms: vec![h_in, h_out + PI],
                             half: sq,
+                            guided: true,
                         });
                     }
                     s = end;
@@ -601,6 +608,7 @@ impl RoadNet {
                 axis: h,
                 arms: vec![h + FRAC_PI_2, h - FRAC_PI_2],
                 half,
+                guided: false,
             });
         }
         self.junctions.sort_by(|a, b| a.s0.total_cmp(&b.s0));
