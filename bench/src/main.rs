@@ -792,6 +792,19 @@ fn render(
             Box::new(|_| "–".into()),
         ),
         (
+            "tract alone (no load-time kernels / rewrites): p50, ms (/ onnxruntime)",
+            Box::new(|r: &Row| {
+                let Some(u) = &r.tract_unrewritten else {
+                    return "same plan".into();
+                };
+                match &r.ort {
+                    Some(o) => format!("{} ({:.2}x)", ms(u.p50_us), u.p50_us / o.p50_us),
+                    None => ms(u.p50_us),
+                }
+            }),
+            Box::new(|_| "–".into()),
+        ),
+        (
             "model size, MB",
             Box::new(|r: &Row| format!("{:.2} (ONNX)", mb(r.size_bytes))),
             Box::new(|p: &Paper| format!("{:.2} (Keras)", p.size_mb)),
@@ -833,7 +846,7 @@ fn render(
         ));
         if let Some(u) = &r.tract_unrewritten {
             md.push_str(&format!(
-                "; without the graph rewrites (same rounds) p50 {} ms, so the rewrites take {:.0}% off",
+                "; tract alone, without the load-time kernels / rewrites (same rounds), p50 {} ms, so they take {:.0}% off",
                 ms(u.p50_us),
                 (1.0 - r.tract.p50_us / u.p50_us) * 100.0
             ));

@@ -360,6 +360,13 @@ fn plain_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
     typed.clone().into_optimized()?.into_runnable()?.spawn()
 }
 
+/// The plain plan with our kernels substituted (what `inference::Model` runs on AVX-512).
+fn kernels_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
+    let (model, done) = inference::kernels::substitute(typed)?;
+    anyhow::ensure!(!done.is_empty(), "no convolution our kernels compute");
+    model.into_optimized()?.into_runnable()?.spawn()
+}
+
 fn nhwc_decluttered(typed: &TypedModel) -> Result<TypedModel> {
     let mut model = typed.clone().into_decluttered()?;
     let t = tract_onnx::tract_core::transform::get_transform("conv_nhwc")?
@@ -727,6 +734,10 @@ fn profile_model(
     let mut nhwc = nhwc_plan(&typed)?;
     let (nhwc_nodes, nhwc_walls, nhwc_unhooked) =
         profile_state(&mut nhwc, &input, &onnx, warmup, runs)?;
+    // Our kernels need AVX-512: elsewhere this plan is the portable fallback, still profiled.
+    let mut kernels = kernels_plan(&typed)?;
+    let (kernels_nodes, kernels_walls, kernels_unhooked) =
+        profile_state(&mut kernels, &input, &onnx, warmup, runs)?;
 
     let ort = ort_profile(
         python,
@@ -741,6 +752,12 @@ fn profile_model(
     for (label, nodes, walls, unhooked) in [
         ("plain", &plain_nodes, &plain_walls, &plain_unhooked),
         ("nhwc", &nhwc_nodes, &nhwc_walls, &nhwc_unhooked),
+        (
+            "plain + dualdrive kernels",
+            &kernels_nodes,
+            &kernels_walls,
+            &kernels_unhooked,
+        ),
     ] {
         let sum: f64 = nodes.iter().map(|n| n.median_us).sum();
         let sum_mean: f64 = nodes.iter().map(|n| n.mean_us).sum();
@@ -793,6 +810,12 @@ fn profile_model(
     for n in &nhwc_nodes {
         *per_source_nhwc.entry(n.source_node.as_str()).or_default() += n.median_us;
     }
+    let mut per_source_kernels: HashMap<&str, f64> = HashMap::new();
+    for n in &kernels_nodes {
+        *per_source_kernels
+            .entry(n.source_node.as_str())
+            .or_default() += n.median_us;
+    }
     let in_shapes: HashMap<String, Vec<usize>> = typed
         .nodes()
         .iter()
@@ -819,7 +842,7 @@ fn profile_model(
         .collect();
     let _ = writeln!(
         md,
-        "### convolutions (ONNX order)\n\n| ONNX node | class | in → out ch | group | input | tract plain µs | tract nhwc µs | onnxruntime µs |\n|---|---|---|---|---|---|---|---|"
+        "### convolutions (ONNX order)\n\n| ONNX node | class | in → out ch | group | input | tract plain µs | tract nhwc µs | plain + dualdrive kernels µs | onnxruntime µs |\n|---|---|---|---|---|---|---|---|---|"
     );
     for name in &onnx.order {
         let (_, class, geom) = &onnx.nodes[name];
@@ -836,12 +859,16 @@ fn profile_model(
             });
         let _ = writeln!(
             md,
-            "| `{name}` | {class} | {} → {} | {} | {want} | {:.1} | {:.1} | {} |",
+            "| `{name}` | {class} | {} → {} | {} | {want} | {:.1} | {:.1} | {:.1} | {} |",
             g.in_ch,
             g.out_ch,
             g.group,
             per_source.get(name.as_str()).copied().unwrap_or(0.0),
             per_source_nhwc.get(name.as_str()).copied().unwrap_or(0.0),
+            per_source_kernels
+                .get(name.as_str())
+                .copied()
+                .unwrap_or(0.0),
             ort_us.map_or("?".to_string(), |u| format!("{u:.1}"))
         );
     }
@@ -911,6 +938,10 @@ fn profile_model(
     };
     add("plain (into_optimized)", Ok(plain));
     add("nhwc (conv_nhwc)", Ok(nhwc));
+    add(
+        "plain + dualdrive kernels (inference::kernels)",
+        Ok(kernels),
+    );
     let tar = scratch.join(format!("{}.nnef.tar", spec.label.replace(' ', "_")));
     add("NNEF round trip, plain", nnef_plan(&typed, false, &tar));
     let tar_size = std::fs::metadata(&tar).map(|m| m.len()).unwrap_or(0);

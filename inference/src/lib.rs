@@ -14,6 +14,7 @@
 //! ```
 
 pub mod frames;
+pub mod kernels;
 pub mod metadata;
 pub mod model;
 pub mod prep;

@@ -14,6 +14,7 @@ use std::time::Instant;
 use tract_onnx::pb;
 use tract_onnx::prelude::*;
 
+use crate::kernels;
 use crate::metadata::{MetadataError, ModelMetadata, Task};
 use crate::rewrite::{self, Rewritten};
 
@@ -134,11 +135,16 @@ pub enum Optimisation {
     Auto,
 }
 
-/// Whether [`ModelFile::into_model_with`] applies the load-time graph rewrites of
-/// [`crate::rewrite`] (each is checked against the unrewritten plan before it is used).
+/// Which load-time graph changes [`ModelFile::into_model_with`] makes (each is checked
+/// against the unchanged plan before it is used).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rewrites {
+    /// Our kernels ([`crate::kernels`]) where the CPU has AVX-512, else the ONNX rewrites of
+    /// [`crate::rewrite`]. The default.
     Apply,
+    /// Only the ONNX rewrites of [`crate::rewrite`] (tract's kernels throughout).
+    OnnxOnly,
+    /// The graph as the file has it.
     Skip,
 }
 
@@ -328,20 +334,47 @@ impl ModelFile {
     }
 
     /// The rewritten model when a rewrite applies and its plain plan agrees with the original's
-    /// on a probe input; otherwise the original (a warning says why).
-    fn rewritten(&self, original: TypedModel) -> (TypedModel, Vec<Rewritten>) {
+    /// on a probe input; otherwise the original (a warning says why). With
+    /// [`Rewrites::Apply`] on a CPU with AVX-512 that is our kernels substituted into the typed
+    /// graph ([`crate::kernels`]); elsewhere, or with [`Rewrites::OnnxOnly`], the ONNX graph
+    /// rewrites of [`crate::rewrite`].
+    fn rewritten(&self, original: TypedModel, rewrites: Rewrites) -> (TypedModel, Vec<Rewritten>) {
+        let use_kernels = match rewrites {
+            Rewrites::Skip => return (original, Vec::new()),
+            Rewrites::Apply => kernels::available(),
+            Rewrites::OnnxOnly => false,
+        };
+        if use_kernels {
+            match kernels::substitute(&original) {
+                Ok((_, done)) if done.is_empty() => {}
+                Ok((candidate, done)) => return self.verified(original, candidate, done),
+                Err(e) => {
+                    tracing::warn!(model = %self.path.display(), error = %format!("{e:#}"), "cannot substitute our kernels, trying the ONNX rewrites");
+                }
+            }
+        }
         let mut proto = self.proto.clone();
         let done = rewrite::apply(&mut proto);
         if done.is_empty() {
             return (original, done);
         }
-        let candidate = match self.typed(&proto) {
-            Ok(m) => m,
+        match self.typed(&proto) {
+            Ok(candidate) => self.verified(original, candidate, done),
             Err(e) => {
                 tracing::warn!(model = %self.path.display(), error = %e, "rewritten graph does not type, using the original");
-                return (original, Vec::new());
+                (original, Vec::new())
             }
-        };
+        }
+    }
+
+    /// `candidate` when its plain plan's outputs match `original`'s on a probe input within
+    /// 1e-5 of the output scale, else `original`.
+    fn verified(
+        &self,
+        original: TypedModel,
+        candidate: TypedModel,
+        done: Vec<Rewritten>,
+    ) -> (TypedModel, Vec<Rewritten>) {
         let input = probe_input(&self.metadata.input.shape());
         let outputs = |m: &TypedModel| -> TractResult<Vec<f32>> {
             let mut state = m.clone().into_optimized()?.into_runnable()?.spawn()?;
@@ -447,10 +480,7 @@ impl ModelFile {
             }));
         }
         let started = Instant::now();
-        let (typed, rewrites) = match rewrites {
-            Rewrites::Apply => self.rewritten(typed),
-            Rewrites::Skip => (typed, Vec::new()),
-        };
+        let (typed, rewrites) = self.rewritten(typed, rewrites);
         let (state, plan_kind) = self.optimise(typed, optimisation)?;
         tracing::info!(
             model = %self.path.display(),
@@ -544,8 +574,12 @@ pub fn describe_rewrites(rewrites: &[Rewritten]) -> String {
     if rewrites.is_empty() {
         return "none".to_string();
     }
-    let mut kinds: Vec<&str> = rewrites.iter().map(|r| r.kind).collect();
-    kinds.dedup();
+    let mut kinds: Vec<&str> = Vec::new();
+    for r in rewrites {
+        if !kinds.contains(&r.kind) {
+            kinds.push(r.kind);
+        }
+    }
     kinds
         .iter()
         .map(|k| {
@@ -554,10 +588,38 @@ pub fn describe_rewrites(rewrites: &[Rewritten]) -> String {
                 .filter(|r| r.kind == *k)
                 .map(|r| r.node.as_str())
                 .collect();
-            format!("{k}: {}", nodes.join(", "))
+            // A whole network's worth of names says nothing more than the count.
+            if nodes.len() > 3 {
+                format!("{k}: {} nodes", nodes.len())
+            } else {
+                format!("{k}: {}", nodes.join(", "))
+            }
         })
         .collect::<Vec<_>>()
         .join("; ")
+}
+
+#[cfg(test)]
+mod describe_tests {
+    use super::*;
+
+    #[test]
+    fn rewrites_are_grouped_by_kind_once_and_counted_when_many() {
+        let r = |node: &str, kind| Rewritten {
+            node: node.to_string(),
+            kind,
+        };
+        let list = [
+            r("a", "x"),
+            r("b", "y"),
+            r("c", "x"),
+            r("d", "y"),
+            r("e", "y"),
+            r("f", "y"),
+        ];
+        assert_eq!(describe_rewrites(&list), "x: a, c; y: 4 nodes");
+        assert_eq!(describe_rewrites(&[]), "none");
+    }
 }
 
 /// A deterministic input in the range of normalised pixels, for checking plans against each
@@ -806,7 +868,7 @@ mod tests {
             model.run().unwrap();
             (model.output(0)[0], model.rewrites().to_vec())
         };
-        let (with, rewrites) = run("pilotnet_modified.onnx", Rewrites::Apply);
+        let (with, rewrites) = run("pilotnet_modified.onnx", Rewrites::OnnxOnly);
         let (without, none) = run("pilotnet_modified.onnx", Rewrites::Skip);
         assert!(none.is_empty());
         assert_eq!(
@@ -824,8 +886,76 @@ mod tests {
         );
         assert!((with - without).abs() <= 1e-6, "{with} vs {without}");
         // The original PilotNet's first conv has 24 output channels: nothing to rewrite.
-        let (_, rewrites) = run("pilotnet.onnx", Rewrites::Apply);
+        let (_, rewrites) = run("pilotnet.onnx", Rewrites::OnnxOnly);
         assert!(rewrites.is_empty(), "{rewrites:?}");
+    }
+
+    /// All outputs of a shipped model on the probe input, and what was substituted.
+    fn shipped_outputs(
+        file: &str,
+        expect: &Expect,
+        rewrites: Rewrites,
+    ) -> (Vec<Vec<f32>>, Vec<Rewritten>) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models")
+            .join(file);
+        let input = probe_input(&[1, 1, 120, 160]);
+        let values = input
+            .try_as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
+            .expect("probe");
+        let mut model = ModelFile::read(path)
+            .and_then(|f| f.into_model_with(expect, Optimisation::Plain, rewrites))
+            .expect("load");
+        model.fill_input(|x| x.copy_from_slice(&values)).unwrap();
+        model.run().unwrap();
+        let outputs = (0..expect.outputs.len())
+            .map(|i| model.output(i).to_vec())
+            .collect();
+        (outputs, model.rewrites().to_vec())
+    }
+
+    #[test]
+    fn shipped_models_run_our_kernels_with_tracts_outputs() {
+        if !kernels::available() {
+            eprintln!("no AVX-512 on this CPU: the kernels are not substituted (checked below)");
+        }
+        let detector = Expect {
+            task: Task::Detection,
+            outputs: vec![
+                ExpectedOutput {
+                    name: Some("cls_logits".into()),
+                    shape: vec![1, 4024, 3],
+                },
+                ExpectedOutput {
+                    name: Some("bbox_regression".into()),
+                    shape: vec![1, 4024, 4],
+                },
+            ],
+        };
+        for (file, expect, convs) in [
+            ("pilotnet.onnx", Expect::steering(), 1),
+            ("pilotnet_modified.onnx", Expect::steering(), 12),
+            ("detector.onnx", detector, 39),
+        ] {
+            let (ours, done) = shipped_outputs(file, &expect, Rewrites::Apply);
+            let (tracts, none) = shipped_outputs(file, &expect, Rewrites::Skip);
+            assert!(none.is_empty());
+            if !kernels::available() {
+                assert!(done.iter().all(|r| !r.kind.contains("kernel")), "{done:?}");
+                continue;
+            }
+            eprintln!("{file}: {done:?}");
+            assert_eq!(done.len(), convs, "{file}: {done:?}");
+            for (a, b) in ours.iter().zip(&tracts) {
+                let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                assert!(
+                    max_abs_diff(a, b) <= 1e-5 * scale,
+                    "{file}: {}",
+                    max_abs_diff(a, b)
+                );
+            }
+        }
     }
 
     #[test]
