@@ -831,11 +831,19 @@ mod avx512 {
             let c0 = block * 16;
             let channels = (conv.in_channels - c0).min(16);
             let base = input.as_ptr().add(c0 * g.in_len());
-            // Zero the tile, then fill the input's part row by row, 16 columns at a time. All
+            // Zero the tile's padding, then fill the input's part row by row, 16 columns at a time. All
             // 16 lanes are always loaded and stored, masked (a zero mask neither reads nor
             // writes), so the transpose stays in registers.
-            for p in 0..ph * pw {
-                _mm512_storeu_ps(tile.add(p * 16), zero);
+            // Only the padding: the input's part is overwritten below.
+            let (rows_from, rows_to) = (g.pad_top.min(ph), (g.pad_top + g.in_h).min(ph));
+            let (cols_from, cols_to) = (g.pad_left.min(pw), (g.pad_left + g.in_w).min(pw));
+            for py in 0..ph {
+                let border_row = py < rows_from || py >= rows_to;
+                for px in 0..pw {
+                    if border_row || px < cols_from || px >= cols_to {
+                        _mm512_storeu_ps(tile.add((py * pw + px) * 16), zero);
+                    }
+                }
             }
             for iy in 0..g.in_h.min(ph.saturating_sub(g.pad_top)) {
                 let py = iy + g.pad_top;
