@@ -471,7 +471,7 @@ mod avx512 {
             let x = 2 * (k0 + t) + parity;
             let left = in_w - x;
             let a = _mm512_maskz_loadu_ps(mask(left), src.add(x));
-            let b = _mm512_maskz_loadu_ps(mask(left.saturating_sub(16)), src.add(x + 16));
+            let b = _mm512_maskz_loadu_ps(mask(left.saturating_sub(16)), src.wrapping_add(x + 16));
             let v = _mm512_permutex2var_ps(a, even, b);
             _mm512_mask_storeu_ps(row.add(first + t), mask(n - t), v);
             t += 16;
@@ -852,17 +852,18 @@ mod avx512 {
                     let m = mask(g.in_w - x0);
                     let mut r = [zero; 16];
                     for (i, v) in r.iter_mut().enumerate() {
-                        let at = base.add(i * g.in_len() + iy * g.in_w + x0);
+                        // Lanes past the last channel load nothing: their address may lie past the input.
+                        let at = base.wrapping_add(i * g.in_len() + iy * g.in_w + x0);
                         *v = _mm512_maskz_loadu_ps(if i < channels { m } else { 0 }, at);
                     }
                     transpose16(&mut r);
                     let columns = (g.in_w - x0)
                         .min(16)
                         .min(pw.saturating_sub(x0 + g.pad_left));
-                    let row = tile.add((py * pw + x0 + g.pad_left) * 16);
+                    let row = tile.wrapping_add((py * pw + x0 + g.pad_left) * 16);
                     for (j, v) in r.iter().enumerate() {
                         let keep: __mmask16 = if j < columns { 0xFFFF } else { 0 };
-                        _mm512_mask_storeu_ps(row.add(j * 16), keep, *v);
+                        _mm512_mask_storeu_ps(row.wrapping_add(j * 16), keep, *v);
                     }
                     x0 += 16;
                 }
@@ -883,7 +884,7 @@ mod avx512 {
                 for (j, v) in r.iter_mut().enumerate() {
                     *v = _mm512_maskz_loadu_ps(
                         if j < n { 0xFFFF } else { 0 },
-                        result.add((p0 + j) * 16),
+                        result.wrapping_add((p0 + j) * 16),
                     );
                 }
                 transpose16(&mut r);
