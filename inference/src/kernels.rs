@@ -295,3 +295,122 @@ pub fn substitute(model: &TypedModel) -> TractResult<(TypedModel, Vec<Rewritten>
     }
     Ok((patched.into_decluttered()?, done))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::synthetic;
+    use tract_onnx::pb;
+
+    fn typed(bytes: &[u8], shape: &[usize]) -> TypedModel {
+        use prost::Message;
+        let proto = pb::ModelProto::decode(bytes).expect("decode");
+        tract_onnx::onnx()
+            .model_for_proto_model(&proto)
+            .and_then(|m| m.with_input_fact(0, f32::fact(shape).into()))
+            .and_then(|m| m.into_typed())
+            .expect("typed")
+    }
+
+    fn run(model: &TypedModel, input: &Tensor) -> Vec<f32> {
+        let plan = model
+            .clone()
+            .into_optimized()
+            .and_then(|m| m.into_runnable())
+            .expect("plan");
+        let out = plan.run(tvec![input.clone().into_tvalue()]).expect("run");
+        out[0]
+            .try_as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
+            .expect("f32 output")
+    }
+
+    fn ramp(shape: &[usize]) -> Tensor {
+        let len: usize = shape.iter().product();
+        let data: Vec<f32> = (0..len)
+            .map(|i| ((i * 7919) % 251) as f32 / 125.0 - 1.0)
+            .collect();
+        Tensor::from_shape(shape, &data).expect("input")
+    }
+
+    fn kinds(done: &[Rewritten]) -> Vec<&'static str> {
+        done.iter().map(|r| r.kind).collect()
+    }
+
+    #[test]
+    fn convolutions_are_substituted_with_their_relu_and_compute_the_same() {
+        let cases: [(Vec<u8>, [usize; 4], Vec<&str>); 4] = [
+            // conv + ReLU, with and without a bias, strided and padded or not
+            (
+                synthetic::single_channel_conv_model(24, 32, 5, 2, 2, Some(0.25)),
+                [1, 1, 24, 32],
+                vec![DEPTHWISE_RELU],
+            ),
+            (
+                synthetic::single_channel_conv_model(12, 16, 3, 1, 1, None),
+                [1, 1, 12, 16],
+                vec![DEPTHWISE_RELU],
+            ),
+            // 1x1 from one channel to 6: a depthwise conv with multiplier 6
+            (
+                synthetic::one_channel_expansion_model(10, 14, 6, Some(-0.1)),
+                [1, 1, 10, 14],
+                vec![DEPTHWISE_RELU],
+            ),
+            // two convs in a row: the first has no ReLU of its own
+            (
+                synthetic::single_channel_stem_model(24, 32, 4),
+                [1, 1, 24, 32],
+                vec![DEPTHWISE, DEPTHWISE_RELU],
+            ),
+        ];
+        for (bytes, shape, expected) in cases {
+            let original = typed(&bytes, &shape);
+            let (substituted, done) = substitute(&original).expect("substitute");
+            assert_eq!(kinds(&done), expected, "{shape:?}");
+            let ours: Vec<String> = substituted
+                .nodes()
+                .iter()
+                .filter(|n| n.op_is::<KernelConv>())
+                .map(|n| n.name.clone())
+                .collect();
+            assert_eq!(ours.len(), expected.len(), "{ours:?}");
+            let input = ramp(&shape);
+            let (a, b) = (run(&original, &input), run(&substituted, &input));
+            assert_eq!(a.len(), b.len());
+            assert!(
+                a.iter().any(|v| *v > 0.0) && a.contains(&0.0),
+                "ReLU must bite"
+            );
+            let diff = crate::max_abs_diff(&a, &b);
+            assert!(diff <= 1e-5, "{shape:?}: max |diff| {diff}");
+        }
+    }
+
+    #[test]
+    fn a_conv_that_is_the_graph_output_is_substituted_without_a_relu() {
+        use prost::Message;
+        // The conv + ReLU model with the ReLU cut off: the conv itself is the output.
+        let bytes = synthetic::single_channel_conv_model(12, 16, 3, 1, 1, Some(0.2));
+        let mut proto = pb::ModelProto::decode(bytes.as_slice()).expect("decode");
+        let graph = proto.graph.as_mut().expect("graph");
+        graph.node.retain(|n| n.op_type != "Relu");
+        graph.output[0].name = "conv".to_string();
+        let original = typed(&proto.encode_to_vec(), &[1, 1, 12, 16]);
+        let (substituted, done) = substitute(&original).expect("substitute");
+        assert_eq!(kinds(&done), [DEPTHWISE]);
+        let input = ramp(&[1, 1, 12, 16]);
+        let (a, b) = (run(&original, &input), run(&substituted, &input));
+        assert!(a.iter().any(|v| *v < 0.0), "no ReLU: negative outputs stay");
+        assert!(crate::max_abs_diff(&a, &b) <= 1e-5);
+    }
+
+    #[test]
+    fn a_graph_without_convolutions_is_left_alone() {
+        let meta = synthetic::steering_metadata("tiny", 4, 4);
+        let bytes = synthetic::steering_model(&meta, [1, 1, 4, 4], 1, 0.5, 0.1);
+        let original = typed(&bytes, &[1, 1, 4, 4]);
+        let (_, done) = substitute(&original).expect("substitute");
+        assert!(done.is_empty(), "{done:?}");
+    }
+}
