@@ -54,7 +54,7 @@ fn main() -> Result<()> {
             for y in 0..h {
                 for x in 0..w {
                     let road = y > h / 2;
-                    let stripe = ((x as f32 + t * 40.0) as usize / 8) % 2 == 0;
+                    let stripe = ((x as f32 + t * 40.0) as usize / 8).is_multiple_of(2);
                     px[y * w + x] = match (road, stripe) {
                         (false, _) => 200 - (y as u8),
                         (true, true) => 90,
