@@ -1010,21 +1010,36 @@ mod tests {
         let bias = values(seed + 1, out_c);
         let input = values(seed + 2, in_c * in_h * in_w);
         let expected = reference::depthwise(&g, in_c, mult, &weights, &bias, activation, &input);
-        for backend in [Backend::Portable, Backend::Avx512] {
+        // The portable backend, and every AVX-512 path the layer allows (where the CPU has
+        // AVX-512; elsewhere `with_backend` falls back to portable and the rows repeat).
+        let paths = [Path::Flattened, Path::RowBlocked, Path::ChannelBlocked];
+        let variants = std::iter::once((Backend::Portable, None))
+            .chain(paths.map(|p| (Backend::Avx512, Some(p))));
+        let mut ran = Vec::new();
+        for (backend, path) in variants {
             let conv = DepthwiseConv::new(g, in_c, mult, weights.clone(), bias.clone(), activation)
                 .unwrap()
                 .with_backend(backend);
+            let conv = match path {
+                Some(path) => match conv.with_path(path) {
+                    Ok(conv) => conv,
+                    Err(_) => continue,
+                },
+                None => conv,
+            };
             // A dirty, reused scratch must not leak into the result.
             let mut scratch = vec![f32::NAN; 7];
             let mut out = vec![f32::NAN; out_c * out_h * out_w];
             conv.run(&input, &mut out, &mut scratch).unwrap();
             conv.run(&input, &mut out, &mut scratch).unwrap();
-            assert_close(
-                &out,
-                &expected,
-                &format!("{g:?} x{mult} {:?}", conv.backend()),
-            );
+            let what = format!("{g:?} x{mult} {:?} {:?}", conv.backend(), conv.path());
+            assert_close(&out, &expected, &what);
+            ran.push(path);
         }
+        // Flattened applies to every layer; row-blocked to kernels of <= 3 rows per phase;
+        // channel-blocked to multiplier 1.
+        assert!(ran.contains(&Some(Path::Flattened)));
+        assert_eq!(ran.contains(&Some(Path::ChannelBlocked)), mult == 1);
     }
 
     #[test]
