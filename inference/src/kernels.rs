@@ -312,26 +312,7 @@ mod tests {
             .expect("typed")
     }
 
-    fn run(model: &TypedModel, input: &Tensor) -> Vec<f32> {
-        let plan = model
-            .clone()
-            .into_optimized()
-            .and_then(|m| m.into_runnable())
-            .expect("plan");
-        let out = plan.run(tvec![input.clone().into_tvalue()]).expect("run");
-        out[0]
-            .try_as_plain_ram()
-            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
-            .expect("f32 output")
-    }
-
-    fn ramp(shape: &[usize]) -> Tensor {
-        let len: usize = shape.iter().product();
-        let data: Vec<f32> = (0..len)
-            .map(|i| ((i * 7919) % 251) as f32 / 125.0 - 1.0)
-            .collect();
-        Tensor::from_shape(shape, &data).expect("input")
-    }
+    use crate::test_support::{ramp_input as ramp, run_typed as run};
 
     fn kinds(done: &[Rewritten]) -> Vec<&'static str> {
         done.iter().map(|r| r.kind).collect()

@@ -39,6 +39,35 @@ pub use model::{
 pub use prep::{ImageView, PrepError, Preprocessor};
 pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};
 
+/// Helpers shared by the graph-rewrite and kernel-substitution tests.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use tract_onnx::prelude::*;
+
+    /// A deterministic input in [-1, 1).
+    pub fn ramp_input(shape: &[usize]) -> Tensor {
+        let len: usize = shape.iter().product();
+        let data: Vec<f32> = (0..len)
+            .map(|i| ((i * 7919) % 251) as f32 / 125.0 - 1.0)
+            .collect();
+        Tensor::from_shape(shape, &data).expect("input")
+    }
+
+    /// The first output of `model`'s optimised plan on `input`.
+    pub fn run_typed(model: &TypedModel, input: &Tensor) -> Vec<f32> {
+        let plan = model
+            .clone()
+            .into_optimized()
+            .and_then(|m| m.into_runnable())
+            .expect("plan");
+        let out = plan.run(tvec![input.clone().into_tvalue()]).expect("run");
+        out[0]
+            .try_as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
+            .expect("f32 output")
+    }
+}
+
 /// Reads a raw little-endian f32 file (the `models/fixtures/*.f32` format).
 pub fn read_f32_file(path: impl AsRef<std::path::Path>) -> std::io::Result<Vec<f32>> {
     let bytes = std::fs::read(path.as_ref())?;

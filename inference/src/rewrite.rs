@@ -349,30 +349,19 @@ mod tests {
 
     fn run(model: &pb::ModelProto, input: &Tensor) -> Vec<f32> {
         let shape = input.shape().to_vec();
-        let plan = tract_onnx::onnx()
+        let typed = tract_onnx::onnx()
             .model_for_proto_model(model)
             .and_then(|m| m.with_input_fact(0, f32::fact(&shape).into()))
-            .and_then(|m| m.into_optimized())
-            .and_then(|m| m.into_runnable())
-            .expect("plan");
-        let out = plan.run(tvec![input.clone().into_tvalue()]).expect("run");
-        out[0]
-            .try_as_plain_ram()
-            .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
-            .expect("f32 output")
+            .and_then(|m| m.into_typed())
+            .expect("typed");
+        crate::test_support::run_typed(&typed, input)
     }
 
     fn decode(bytes: &[u8]) -> pb::ModelProto {
         pb::ModelProto::decode(bytes).expect("decode")
     }
 
-    fn ramp_input(shape: &[usize]) -> Tensor {
-        let len: usize = shape.iter().product();
-        let data: Vec<f32> = (0..len)
-            .map(|i| ((i * 7919) % 251) as f32 / 125.0 - 1.0)
-            .collect();
-        Tensor::from_shape(shape, &data).expect("input")
-    }
+    use crate::test_support::ramp_input;
 
     #[test]
     fn single_channel_conv_is_rewritten_and_computes_the_same() {
