@@ -39,6 +39,25 @@ pub use model::{
 pub use prep::{ImageView, PrepError, Preprocessor};
 pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};
 
+/// Reads a raw little-endian f32 file (the `models/fixtures/*.f32` format).
+pub fn read_f32_file(path: impl AsRef<std::path::Path>) -> std::io::Result<Vec<f32>> {
+    let bytes = std::fs::read(path.as_ref())?;
+    if bytes.len() % 4 != 0 {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!(
+                "{}: {} bytes is not a whole number of f32 values",
+                path.as_ref().display(),
+                bytes.len()
+            ),
+        ));
+    }
+    Ok(bytes
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect())
+}
+
 /// Helpers shared by the graph-rewrite and kernel-substitution tests.
 #[cfg(test)]
 pub(crate) mod test_support {
@@ -66,23 +85,4 @@ pub(crate) mod test_support {
             .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
             .expect("f32 output")
     }
-}
-
-/// Reads a raw little-endian f32 file (the `models/fixtures/*.f32` format).
-pub fn read_f32_file(path: impl AsRef<std::path::Path>) -> std::io::Result<Vec<f32>> {
-    let bytes = std::fs::read(path.as_ref())?;
-    if bytes.len() % 4 != 0 {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidData,
-            format!(
-                "{}: {} bytes is not a whole number of f32 values",
-                path.as_ref().display(),
-                bytes.len()
-            ),
-        ));
-    }
-    Ok(bytes
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect())
 }
