@@ -120,6 +120,13 @@ pub const DEFAULT_HOLD_S: f32 = 0.4;
 /// a vehicle right in front can be too close for the detector to see, and releasing then would
 /// roll the car into it.
 pub const STANDSTILL_HOLD_S: f64 = 10.0;
+/// A vehicle in the lane tracked within the start-braking distance at standstill (`1.5 ×
+/// min_gap`) that then vanishes is taken as too close for the detector to see (it loses a car
+/// that fills the view): the brake stays fully on for this long after the last such sighting,
+/// long enough to bring the car to a stop, where the standstill hold takes over. Seen in the
+/// highway lead-vehicle-stops scenario, paper mode: the car ahead went undetected 1.5 m in
+/// front, the 0.4 s hold ran out at 1.1 m/s, and the throttle drove the car into it.
+pub const LOST_CLOSE_HOLD_S: f64 = 1.0;
 /// Ego speed (m/s) under which the car counts as stopped.
 const STOPPED_MPS: f32 = 0.5;
 
@@ -136,6 +143,9 @@ pub struct Decider {
     standstill_since: Option<f64>,
     /// Paper mode: the last frame's brake was on (held or not): its release threshold applies.
     paper_braking: bool,
+    /// World time of the last frame with an in-lane vehicle within the standstill start
+    /// distance (see [`LOST_CLOSE_HOLD_S`]).
+    close_seen: Option<f64>,
 }
 
 impl Decider {
@@ -148,6 +158,7 @@ impl Decider {
             held: None,
             standstill_since: None,
             paper_braking: false,
+            close_seen: None,
         }
     }
 
@@ -213,7 +224,18 @@ impl Decider {
         let mut most_confident: Option<&Detection> = None;
         let mut nearest: Option<(f32, &Detection)> = None;
         let mut lowest: Option<&Detection> = None;
-        for det in vehicles.iter().filter(|d| self.lane.contains_box(&d.bbox)) {
+        for det in vehicles.iter() {
+            if !self.lane.contains_box(&det.bbox) {
+                tracing::trace!(
+                    score = det.score,
+                    x1 = det.bbox.x1,
+                    y1 = det.bbox.y1,
+                    x2 = det.bbox.x2,
+                    y2 = det.bbox.y2,
+                    "vehicle outside the lane"
+                );
+                continue;
+            }
             in_lane += 1;
             if most_confident.is_none_or(|m| det.score > m.score) {
                 most_confident = Some(det);
@@ -279,6 +301,18 @@ impl Decider {
                 decision.ttc_s = ttc;
                 let by_ttc = ramp(ttc, self.config.ttc_full_s, self.config.ttc_start_s);
                 decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
+            }
+        }
+        let (_, close_m) = distance_thresholds(&self.config, 0.0);
+        if nearest.is_some_and(|(d, _)| d <= close_m) {
+            self.close_seen = Some(time_s);
+        } else if in_lane == 0 {
+            let lost_close = self
+                .close_seen
+                .is_some_and(|t| time_s >= t && time_s - t < LOST_CLOSE_HOLD_S);
+            if lost_close {
+                tracing::trace!("in-lane vehicle lost at close range: braking");
+                decision.brake = 1.0;
             }
         }
         decision.brake = self.hold(time_s, decision.brake);
@@ -423,6 +457,51 @@ mod tests {
         );
         assert_eq!(d.decide(&[], &cam, 9.0, 0.0).brake, 1.0);
         assert_eq!(d.decide(&[], &cam, 10.5, 0.0).brake, 0.0);
+    }
+
+    #[test]
+    fn a_vehicle_lost_at_close_range_keeps_the_brake_on_until_the_car_stops() {
+        let cam = camera();
+        for mode in [BrakeMode::Paper, BrakeMode::Geometric] {
+            let mut d = decider(mode).with_hold(0.4);
+            // Closing in on a car 3.5 m ahead at 2 m/s, braking.
+            assert_eq!(
+                d.decide(&[car_at(&cam, 3.5, 0.95)], &cam, 0.0, 2.0).brake,
+                1.0
+            );
+            // It fills the view and the detector loses it: the 0.4 s hold is not enough.
+            assert_eq!(
+                d.decide(&[], &cam, 0.5, 1.1).brake,
+                1.0,
+                "{mode:?}: still rolling"
+            );
+            assert_eq!(d.decide(&[], &cam, 0.8, 0.6).brake, 1.0, "{mode:?}");
+            // Stopped: the standstill hold keeps it on past the lost-vehicle window.
+            assert_eq!(
+                d.decide(&[], &cam, 0.9, 0.0).brake,
+                1.0,
+                "{mode:?}: stopped"
+            );
+            assert_eq!(
+                d.decide(&[], &cam, 3.0, 0.0).brake,
+                1.0,
+                "{mode:?}: standstill"
+            );
+        }
+        // A vehicle lost far away releases after the ordinary hold.
+        let mut d = decider(BrakeMode::Paper).with_hold(0.4);
+        assert_eq!(
+            d.decide(&[car_at(&cam, 12.0, 0.95)], &cam, 0.0, 8.0).brake,
+            1.0
+        );
+        assert_eq!(d.decide(&[], &cam, 0.5, 7.0).brake, 0.0);
+        // And a close sighting long ago does not brake for an empty road.
+        let mut d = decider(BrakeMode::Paper).with_hold(0.4);
+        assert_eq!(
+            d.decide(&[car_at(&cam, 3.5, 0.95)], &cam, 0.0, 2.0).brake,
+            1.0
+        );
+        assert_eq!(d.decide(&[], &cam, 1.5, 2.0).brake, 0.0);
     }
 
     #[test]

@@ -37,7 +37,8 @@ const DEFAULT_MODEL: &str = "models/detector.onnx";
 ///
 /// Coordinates of the lane region are normalised image coordinates: x 0 = left edge, 1 = right
 /// edge; y 0 = top, 1 = bottom. A vehicle is in the lane when the bottom-centre of its box is
-/// inside the trapezoid.
+/// inside the trapezoid; a box cut by the left or right image edge (a vehicle beside the ego)
+/// must also reach into the middle half of the lane at its bottom row.
 #[derive(Debug, Parser)]
 #[command(version, about, long_about)]
 struct Args {

@@ -303,14 +303,27 @@ LANE_REGION_TOP_Y, LANE_REGION_TOP_X = 0.45, (0.45, 0.55)
 LANE_REGION_BOTTOM_Y, LANE_REGION_BOTTOM_X = 1.0, (0.1, 0.9)
 
 
+# brake-proc/src/lane.rs: a box cut by the left or right image edge must also reach the middle
+# EGO_PATH_SHARE of the lane at its bottom row (a vehicle beside the ego is not in its lane).
+EGO_PATH_SHARE, EDGE_MARGIN = 0.5, 0.01
+
+
 def in_lane_region(boxes_xyxy: torch.Tensor) -> torch.Tensor:
-    """Whether each box's bottom centre lies in brake-proc's default lane trapezoid."""
+    """Whether brake-proc's default lane region takes each box as in the lane: the bottom centre
+    in the trapezoid and, for a box cut by one side of the image, its inner side in the ego's
+    path (brake-proc/src/lane.rs, the same rule)."""
     x = (boxes_xyxy[:, 0] + boxes_xyxy[:, 2]) / 2
     y = boxes_xyxy[:, 3]
     f = ((y - LANE_REGION_TOP_Y) / (LANE_REGION_BOTTOM_Y - LANE_REGION_TOP_Y)).clamp(0, 1)
     left = LANE_REGION_TOP_X[0] + (LANE_REGION_BOTTOM_X[0] - LANE_REGION_TOP_X[0]) * f
     right = LANE_REGION_TOP_X[1] + (LANE_REGION_BOTTOM_X[1] - LANE_REGION_TOP_X[1]) * f
-    return (y >= LANE_REGION_TOP_Y) & (x >= left) & (x <= right)
+    inside = (y >= LANE_REGION_TOP_Y) & (y <= LANE_REGION_BOTTOM_Y) & (x >= left) & (x <= right)
+    cut_left = boxes_xyxy[:, 0] <= EDGE_MARGIN
+    cut_right = boxes_xyxy[:, 2] >= 1.0 - EDGE_MARGIN
+    centre, half_path = (left + right) / 2, EGO_PATH_SHARE * (right - left) / 2
+    reaches = torch.where(cut_right, boxes_xyxy[:, 0] <= centre + half_path,
+                          boxes_xyxy[:, 2] >= centre - half_path)
+    return inside & ((cut_left == cut_right) | reaches)
 
 
 def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0.5,

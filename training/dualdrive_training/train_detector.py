@@ -65,6 +65,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repeat each training frame with an in-lane vehicle within 40 m N times "
                         "per epoch (the vehicles braking depends on: mostly seen from behind, "
                         "without the headlights that make oncoming ones easy)")
+    p.add_argument("--extra-train", type=Path, action="append", default=[], metavar="DIR",
+                   help="another dataset (with detections.json) whose frames only join the "
+                        "training set (repeatable); validation and test stay --data's drives")
+    p.add_argument("--freeze-bn", choices=["auto", "yes", "no"], default="auto",
+                   help="keep the BatchNorm statistics fixed while training (their scale and "
+                        "shift still learn); auto = yes when --init is an .onnx file, whose "
+                        "folded BatchNorm has no batch statistics left")
     p.add_argument("--init", type=Path, default=None,
                    help="initialise from a checkpoint (ours, or a COCO-pretrained state_dict); "
                         "tensors are matched by name and shape, 3-channel first convs are "
@@ -81,7 +88,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def init_from(model: torch.nn.Module, path: Path) -> tuple[int, int]:
-    """Load matching tensors from ``path``; returns (loaded, skipped)."""
+    """Load matching tensors from ``path``; returns (loaded, skipped). A shipped ``.onnx``
+    (BatchNorm folded into the convolutions) loads whole, with identity BatchNorm statistics."""
+    if path.suffix == ".onnx":
+        from .onnx_init import load_onnx_weights
+
+        load_onnx_weights(model, path, input_shape=(1, model.cfg.in_channels,
+                                                    *model.cfg.input_hw))
+        n = len(model.state_dict())
+        return n, 0
     if not path.is_file():
         raise CheckpointError(f"{path}: --init checkpoint does not exist")
     try:
@@ -164,6 +179,15 @@ def train(args: argparse.Namespace) -> dict:
     targets = load_targets(args.data, ds.frames, ds.width, ds.height)
     tr, va, te = D.split_by_drive(ds.drives, ds.conditions, test_fraction=args.test_fraction,
                                   val_fraction=args.val_fraction, seed=args.seed, ticks=ds.ticks)
+    if args.extra_train:
+        extras = [D.load_dataset(p, cache_dir=args.cache_dir or out / "cache",
+                                 show_progress=not args.no_progress) for p in args.extra_train]
+        for e in extras:
+            targets = targets + load_targets(e.root, e.frames, e.width, e.height)
+        ds, extra_idx = D.with_training_only(ds, extras)
+        tr = np.concatenate([tr, extra_idx])
+        log.info("--extra-train: %d frames from %s join the training set", len(extra_idx),
+                 ", ".join(str(p) for p in args.extra_train))
     has = np.array([len(t["boxes"]) > 0 for t in targets])
     rng = np.random.default_rng(args.seed)
     empty = tr[~has[tr]]
@@ -185,6 +209,10 @@ def train(args: argparse.Namespace) -> dict:
                                         input_hw=(ds.height, ds.width)))
     if args.init and not args.resume:
         init_from(model, args.init)
+    freeze_bn = args.freeze_bn == "yes" or (
+        args.freeze_bn == "auto" and args.init is not None and args.init.suffix == ".onnx")
+    if freeze_bn:
+        log.info("BatchNorm statistics frozen (--freeze-bn %s)", args.freeze_bn)
     model = model.to(memory_format=torch.channels_last)
     n_params = sum(p.numel() for p in model.parameters())
     log.info("detector: %d parameters, %d anchors, feature maps %s", n_params,
@@ -206,6 +234,10 @@ def train(args: argparse.Namespace) -> dict:
             stopped = "time budget / schedule done"
             break
         model.train()
+        if freeze_bn:
+            for m in model.modules():
+                if isinstance(m, torch.nn.BatchNorm2d):
+                    m.eval()
         t_ep = Timer()
         perm = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)]
         it = batches(steps_per_epoch, f"detector epoch {epoch}", no_progress=args.no_progress)
@@ -275,9 +307,11 @@ def train(args: argparse.Namespace) -> dict:
     rows = csvlog.read()
     # The boxes are part of the detector's data: a re-labelled dataset is a different one.
     content_sha = D.combine_sha256(ds.content_sha256,
-                                   D.sha256_file(Path(args.data) / "detections.json"))
+                                   *[D.sha256_file(Path(d) / "detections.json")
+                                     for d in [args.data, *args.extra_train]])
     result = {"model": "detector", "parameters": n_params, "anchors": len(model.anchors),
               "width_mult": args.width_mult, "dataset": str(args.data),
+              "extra_train": [str(p) for p in args.extra_train],
               "dataset_sha256": ds.labels_sha256,
               "dataset_content_sha256": content_sha,
               "frames": {"train": int(len(tr)), "val": int(len(va)), "test": int(len(te))},

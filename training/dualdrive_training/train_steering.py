@@ -74,9 +74,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "times per epoch (sharp turns are rare but decide closed-loop autonomy)")
     p.add_argument("--turn-threshold", type=float, default=0.25)
     p.add_argument("--init", type=Path, default=None,
-                   help="start from the weights of this checkpoint of the same model (e.g. a "
-                        "previous run's best.pt, to fine-tune on new data); optimizer, schedule "
-                        "and epochs start afresh")
+                   help="start from the weights of this checkpoint of the same model (a previous "
+                        "run's best.pt, or a shipped .onnx such as models/pilotnet_modified.onnx) "
+                        "to fine-tune on new data; optimizer, schedule and epochs start afresh")
+    p.add_argument("--teacher", type=Path, default=None, metavar="MODEL",
+                   help="distil from this trained steering model (.onnx with dualdrive metadata, "
+                        "or a best.pt): the loss adds the MSE to the teacher's output on the same "
+                        "augmented input, weighted by --distill-weight")
+    p.add_argument("--distill-weight", type=float, default=0.5,
+                   help="with --teacher: loss = (1 - w) * MSE(label) + w * MSE(teacher)")
+    p.add_argument("--ema-decay", type=float, default=0.0,
+                   help="keep an exponential moving average of the weights with this decay per "
+                        "step (e.g. 0.999; 0 = off); validation, best.pt and the export use it")
     p.add_argument("--export-dir", type=Path, default=None,
                    help="after training, export <model>.onnx + fixtures into this directory "
                         "(e.g. models)")
@@ -85,6 +94,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no tqdm progress bars")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def load_steering_weights(model: torch.nn.Module, path: Path, model_name: str) -> None:
+    """Weights of ``model_name`` from a best.pt / last.pt or a shipped .onnx file."""
+    if path.suffix == ".onnx":
+        from .onnx_init import load_onnx_weights
+
+        load_onnx_weights(model, path, input_shape=(1, 1, 120, 160))
+    else:
+        model.load_state_dict(load_checkpoint(path, kind="steering",
+                                              model_name=model_name)["model"])
+
+
+def load_teacher(path: Path) -> torch.nn.Module:
+    """A frozen steering model for distillation; its architecture comes from the file."""
+    if path.suffix == ".onnx":
+        import onnx
+
+        if not path.is_file():
+            raise DualdriveError(f"{path}: --teacher file does not exist")
+        meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False)
+                .metadata_props}
+        name = meta.get("dualdrive.model_name")
+        if name not in STEERING_MODELS:
+            raise DualdriveError(f"{path}: metadata field 'dualdrive.model_name' expected one of "
+                                 f"{sorted(STEERING_MODELS)}, found {name!r}")
+    else:
+        ck = load_checkpoint(path, kind="steering")
+        name = ck.get("model_name")
+    teacher = build_steering_model(name)
+    load_steering_weights(teacher, path, name)
+    teacher = teacher.to(memory_format=torch.channels_last).eval()
+    for q in teacher.parameters():
+        q.requires_grad_(False)
+    log.info("--teacher: %s (%s, %d parameters)", path, name, count_parameters(teacher))
+    return teacher
+
+
+class WeightAverage:
+    """Exponential moving average of a model's weights (a copy that is evaluated and shipped)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        import copy
+
+        self.decay = decay
+        self.model = copy.deepcopy(model)
+        for q in self.model.parameters():
+            q.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        for a, q in zip(self.model.parameters(), model.parameters()):
+            a.mul_(self.decay).add_(q.detach(), alpha=1.0 - self.decay)
+        for a, q in zip(self.model.buffers(), model.buffers()):
+            a.copy_(q)
 
 
 @torch.no_grad()
@@ -158,13 +222,21 @@ def train(args: argparse.Namespace) -> dict:
     steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
     start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if args.init is not None and not args.resume:
-        ck = load_checkpoint(args.init, kind="steering", model_name=args.model)
-        model.load_state_dict(ck["model"])
-        log.info("--init: weights from %s (epoch %s)", args.init, ck.get("epoch"))
+        load_steering_weights(model, args.init, args.model)
+        log.info("--init: weights from %s", args.init)
+    teacher = load_teacher(args.teacher) if args.teacher is not None else None
+    if teacher is not None and not 0.0 <= args.distill_weight <= 1.0:
+        raise DualdriveError(f"--distill-weight: expected a value in [0, 1], found "
+                             f"{args.distill_weight}")
+    if not 0.0 <= args.ema_decay < 1.0:
+        raise DualdriveError(f"--ema-decay: expected a value in [0, 1), found {args.ema_decay}")
+    ema = WeightAverage(model, args.ema_decay) if args.ema_decay > 0 else None
     if args.resume:
         ck, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
             out / "last.pt", model, opt, kind="steering", model_name=args.model)
         torch.set_rng_state(ck["torch_rng"])
+        if ema is not None and "ema" in ck:
+            ema.model.load_state_dict(ck["ema"])
         log.info("resumed from %s at epoch %d (best val mse %.5f)", out / "last.pt",
                  start_epoch, best)
     csvlog = CsvLog(out / "log.csv", FIELDS, resume=args.resume)
@@ -191,9 +263,17 @@ def train(args: argparse.Namespace) -> dict:
             lr = sched.lr(sched.progress(step, timer.elapsed()))
             set_lr(opt, lr)
             opt.zero_grad(set_to_none=True)
-            loss = F.mse_loss(model(x).view(-1), y)
+            pred = model(x).view(-1)
+            loss = F.mse_loss(pred, y)
+            if teacher is not None:
+                with torch.no_grad():
+                    soft = teacher(x).view(-1)
+                w = args.distill_weight
+                loss = (1.0 - w) * loss + w * F.mse_loss(pred, soft)
             loss.backward()
             opt.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             tot += float(loss) * len(idx)
             n += len(idx)
@@ -202,8 +282,9 @@ def train(args: argparse.Namespace) -> dict:
             if sched.done(step, timer.elapsed()):
                 break
         train_loss = tot / max(1, n)
+        scored = ema.model if ema is not None else model
         if len(va):
-            pv = predict(model, ds.images, va)
+            pv = predict(scored, ds.images, va)
             val_mse = float(((pv - y_all[va]) ** 2).mean())
             val_mae = float((pv - y_all[va]).abs().mean())
         else:
@@ -219,7 +300,10 @@ def train(args: argparse.Namespace) -> dict:
                                      step=step, timer=timer, args=args,
                                      best_extra={"val_mse": val_mse, "val_mae": val_mae,
                                                  "selected_by": args.select_by},
-                                     last_extra={"torch_rng": torch.get_rng_state()})
+                                     last_extra={"torch_rng": torch.get_rng_state(),
+                                                 **({"ema": ema.model.state_dict()}
+                                                    if ema is not None else {})},
+                                     scored_model=scored)
         plot_curves(csvlog.read(), out / "curves.png", f"{args.model}: MSE",
                     [("train_loss", "train (augmented)"), ("val_mse", "validation")])
         if bad >= args.patience:

@@ -185,14 +185,16 @@ def resume_checkpoint(path: Path, model: torch.nn.Module, opt: torch.optim.Optim
 def checkpoint_epoch(out: Path, score: float, best: float, bad: int, *, kind: str,
                      model_name: str, model: torch.nn.Module, opt: torch.optim.Optimizer,
                      epoch: int, step: int, timer: "Timer", args, best_extra: dict,
-                     last_extra: dict) -> tuple[float, int]:
+                     last_extra: dict,
+                     scored_model: torch.nn.Module | None = None) -> tuple[float, int]:
     """End of an epoch: a score below ``best`` (by more than 1e-6) writes best.pt and resets the
     epochs without improvement, else they grow by one; last.pt is always written. Returns the new
-    (best, bad)."""
+    (best, bad). ``scored_model`` (default ``model``) is the one the score was measured on and
+    best.pt keeps, e.g. the weight average when training keeps one."""
     if score < best - 1e-6:
         best, bad = score, 0
         save_checkpoint(out / "best.pt", kind=kind, model_name=model_name,
-                        model=model.state_dict(), epoch=epoch, **best_extra)
+                        model=(scored_model or model).state_dict(), epoch=epoch, **best_extra)
     else:
         bad += 1
     save_checkpoint(out / "last.pt", kind=kind, model_name=model_name,

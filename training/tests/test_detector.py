@@ -105,6 +105,15 @@ def test_precision_there_counts_only_false_alarms_in_the_region():
     assert in_lane_region(in_region[None]).item() and not in_lane_region(off_region[None]).item()
 
 
+def test_lane_region_leaves_out_a_vehicle_alongside_like_brake_proc():
+    # brake-proc/src/lane.rs's cases: the truck beside the ego (cut by the right edge), its
+    # mirror image, the same box not cut, a close cut-in reaching the ego's path, a full view.
+    boxes = torch.tensor([[0.7125, 0.114, 0.9987, 0.9546], [0.0013, 0.114, 0.2875, 0.9546],
+                          [0.72, 0.114, 0.95, 0.9546], [0.62, 0.3, 0.999, 0.95],
+                          [0.0, 0.2, 1.0, 1.0]])
+    assert in_lane_region(boxes).tolist() == [False, False, True, True, True]
+
+
 def test_recall_by_condition_names_the_condition_that_misses():
     box = torch.tensor([[0.45, 0.6, 0.55, 0.7]])
     g = {"boxes": box, "labels": torch.tensor([1]), "in_lane": torch.tensor([True]),
