@@ -10,7 +10,10 @@ pub mod publish;
 pub mod ttc;
 
 pub use decide::{Decider, Decision, DecisionConfig};
-pub use detect::{generate_anchors, Anchor, BoxF, Detection, PostConfig, Postprocessor};
+pub use detect::{
+    add_second_look, generate_anchors, Anchor, BoxF, ClassScores, Detection, PostConfig,
+    Postprocessor,
+};
 pub use geometry::{Camera, EstimateConfig};
 pub use lane::LaneRegion;
 pub use publish::{detection_list, lane_polygon};

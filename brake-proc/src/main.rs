@@ -15,15 +15,15 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use brake_proc::ttc::TrackConfig;
 use brake_proc::{
-    detection_list, generate_anchors, lane_polygon, vehicle_mask, Camera, Decider, DecisionConfig,
-    Detection, EstimateConfig, LaneRegion, PostConfig, Postprocessor, Tracker,
-    DEFAULT_VEHICLE_CLASSES,
+    add_second_look, detection_list, generate_anchors, lane_polygon, vehicle_mask, Camera,
+    ClassScores, Decider, DecisionConfig, Detection, EstimateConfig, LaneRegion, PostConfig,
+    Postprocessor, Tracker, DEFAULT_VEHICLE_CLASSES,
 };
 use clap::Parser;
 use inference::process::{LoopArgs, Plan};
 use inference::{
     elapsed_us, serve, Expect, ExpectedOutput, FrameStats, Model, ModelFile, Preprocessor,
-    ProcessStats, Service, Task,
+    ProcessStats, Region, Service, Task,
 };
 use schemas::text::FixedText;
 use schemas::{BrakeCommand, BrakeMode, CommandStatus, DetectionList, Frame, SCHEMA_VERSION};
@@ -60,11 +60,37 @@ struct Args {
     #[arg(long, value_enum, default_value_t = Mode::Geometric)]
     brake_mode: Mode,
 
-    /// Softmax score above which a detection is kept.
+    /// How class probabilities become detections: merged (one vehicle candidate per anchor,
+    /// scored by the summed probability of the --vehicle-classes, one NMS over all) or per-class
+    /// (torchvision's SSD post-processing: a candidate and an NMS per class).
+    #[arg(long, value_enum, default_value_t = ClassScoresArg::Merged)]
+    class_scores: ClassScoresArg,
+
+    /// Second look: also run the detector on --second-look-window, magnified to the model input,
+    /// and fuse its boxes with the full frame's (NMS). Far vehicles near the road's vanishing
+    /// point get more pixels: on sim-v5's held-out drives the in-lane vehicles within 40 m found
+    /// at score 0.5 go 0.77 -> 0.97 (30-40 m: 0.43 -> 0.82) at a precision there of 0.955 ->
+    /// 0.941. Costs a second inference per frame. auto: on in geometric mode, off in paper mode
+    /// (the paper's rule takes every confident in-lane vehicle as too close, so the detector's
+    /// reach is its distance threshold: seeing farther makes it brake for far cars).
+    #[arg(long, value_enum, default_value_t = SecondLook::Auto)]
+    second_look: SecondLook,
+
+    /// The second look's window of the frame: x1,y1,x2,y2 (normalised). The default is the
+    /// road ahead, magnified 1.6x.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        value_name = "X1,Y1,X2,Y2",
+        default_values_t = [0.1875, 0.2, 0.8125, 0.825]
+    )]
+    second_look_window: Vec<f32>,
+
+    /// Score above which a detection is kept (see --class-scores).
     #[arg(long, default_value_t = 0.5)]
     score_threshold: f32,
 
-    /// IoU above which a lower-scored box of the same class is suppressed (per-class NMS).
+    /// IoU above which a lower-scored overlapping box is suppressed (NMS).
     #[arg(long, default_value_t = 0.45)]
     nms_iou: f32,
 
@@ -174,6 +200,28 @@ impl From<Mode> for BrakeMode {
     }
 }
 
+#[derive(Debug, Clone, Copy, PartialEq, clap::ValueEnum)]
+enum SecondLook {
+    Auto,
+    On,
+    Off,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+enum ClassScoresArg {
+    Merged,
+    PerClass,
+}
+
+impl From<ClassScoresArg> for ClassScores {
+    fn from(arg: ClassScoresArg) -> Self {
+        match arg {
+            ClassScoresArg::Merged => ClassScores::Merged,
+            ClassScoresArg::PerClass => ClassScores::PerClass,
+        }
+    }
+}
+
 fn main() -> ExitCode {
     let args = Args::parse();
     inference::process::main("brake-proc", args.common.log_json, || run(args))
@@ -184,6 +232,8 @@ struct Detector {
     model: Model,
     prep: Preprocessor,
     post: Postprocessor,
+    /// The second look's window and its detections (reused between frames).
+    second_look: Option<(Preprocessor, Vec<Detection>)>,
 }
 
 fn load_detector(args: &Args) -> Result<Detector> {
@@ -226,11 +276,18 @@ fn load_detector(args: &Args) -> Result<Detector> {
         .into_model(&expect, args.plan.into())
         .context("cannot use the detector model")?;
     let prep = Preprocessor::new(&model.metadata().input);
+    let second_look = second_look_region(args)?.map(|region| {
+        (
+            Preprocessor::with_region(&model.metadata().input, region),
+            Vec::new(),
+        )
+    });
     let post = Postprocessor::new(
         anchors,
         detection.box_coder_weights,
         mask,
         PostConfig {
+            class_scores: args.class_scores.into(),
             score_threshold: args.score_threshold,
             iou_threshold: args.nms_iou,
             ..PostConfig::default()
@@ -239,9 +296,34 @@ fn load_detector(args: &Args) -> Result<Detector> {
     tracing::info!(
         classes = %detection.classes.join(","),
         anchors = post.anchors().len(),
+        second_look = ?second_look.as_ref().map(|(p, _)| p.region()),
         "detector ready"
     );
-    Ok(Detector { model, prep, post })
+    Ok(Detector {
+        model,
+        prep,
+        post,
+        second_look,
+    })
+}
+
+/// The checked --second-look-window when the second look is on (see --second-look).
+fn second_look_region(args: &Args) -> Result<Option<Region>> {
+    let [x1, y1, x2, y2] = args.second_look_window[..] else {
+        anyhow::bail!(
+            "--second-look-window has {} value(s), expected four: X1,Y1,X2,Y2 (e.g. 0.1875,0.2,0.8125,0.825)",
+            args.second_look_window.len()
+        );
+    };
+    let region = Region { x1, y1, x2, y2 }
+        .validated()
+        .context("--second-look-window")?;
+    let on = match args.second_look {
+        SecondLook::On => true,
+        SecondLook::Off => false,
+        SecondLook::Auto => matches!(args.brake_mode, Mode::Geometric),
+    };
+    Ok(on.then_some(region))
 }
 
 fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> {
@@ -611,18 +693,42 @@ fn infer(
     inference_us: &mut u32,
     detections: &mut Vec<Detection>,
 ) -> Result<()> {
-    let Detector { model, prep, post } = detector;
+    let Detector {
+        model,
+        prep,
+        post,
+        second_look,
+    } = detector;
+    *inference_us = detect_in(model, prep, post, frame, detections)?;
+    if let Some((zoom_prep, zoomed)) = second_look {
+        *inference_us += detect_in(model, zoom_prep, post, frame, zoomed)?;
+        let window = zoom_prep
+            .region()
+            .snapped(frame.width as usize, frame.height as usize);
+        add_second_look(detections, zoomed, &window, post.config());
+    }
+    Ok(())
+}
+
+/// One detector pass over what `prep` takes of the frame; returns the inference time (us).
+fn detect_in(
+    model: &mut Model,
+    prep: &mut Preprocessor,
+    post: &mut Postprocessor,
+    frame: &Frame,
+    detections: &mut Vec<Detection>,
+) -> Result<u32> {
     model.fill_input(|input| prep.prepare_frame(frame, input))??;
     let started = Instant::now();
     model.run()?;
-    *inference_us = elapsed_us(started);
+    let took = elapsed_us(started);
     let (cls, boxes) = (model.output(0), model.output(1));
     anyhow::ensure!(
         cls.iter().chain(boxes).all(|v| v.is_finite()),
         "detector output holds NaN/inf"
     );
     post.run(cls, boxes, detections);
-    Ok(())
+    Ok(took)
 }
 
 #[cfg(test)]
@@ -695,8 +801,9 @@ mod tests {
         assert!(cmd.confidence > 0.99);
         assert_eq!(cmd.brake, 1.0);
         assert_eq!((cmd.frame_seq, cmd.frames_skipped), (4, 1));
-        // Below the paper threshold: detected, no braking.
-        let model = detector_file("unsure.onnx", 1.5);
+        // Below the paper threshold: detected, no braking. Logits (0, 0.8, 0): car 0.53, truck
+        // 0.24, merged vehicle score 0.76 < 0.8.
+        let model = detector_file("unsure.onnx", 0.8);
         let cmd = run_once(
             &["--brake-mode", "paper", "--score-threshold", "0.3"],
             &model,
@@ -775,8 +882,15 @@ mod tests {
     #[test]
     fn the_detection_list_carries_the_box_and_the_lane() {
         let model = detector_file("list.onnx", 6.0);
-        let args =
-            Args::try_parse_from(["brake-proc", "--model", model.to_str().unwrap()]).unwrap();
+        // One look: the synthetic detector's one box (the second look would add its copy).
+        let args = Args::try_parse_from([
+            "brake-proc",
+            "--model",
+            model.to_str().unwrap(),
+            "--second-look",
+            "off",
+        ])
+        .unwrap();
         let (lane, decision, track) = check_args(&args).unwrap();
         let mut detector = load_detector(&args).unwrap();
         let mut decider = Decider::new(decision, lane, Tracker::new(track));
@@ -815,6 +929,54 @@ mod tests {
     }
 
     #[test]
+    fn the_second_look_sees_the_centre_again_magnified() {
+        // The synthetic detector answers every input with the same centred box (0.35-0.65):
+        // the second look's copy of it maps to 0.41-0.59 of the frame (window 0.1875-0.8125,
+        // 0.2-0.825), overlapping the first by IoU 0.39 < 0.45, so both are kept.
+        let model = detector_file("twice.onnx", 6.0);
+        let once = run_once(&["--brake-mode", "paper"], &model);
+        assert_eq!(
+            (once.detections, once.in_lane),
+            (1, 1),
+            "auto: off in paper mode"
+        );
+        let once = run_once(&["--second-look", "off"], &model);
+        assert_eq!(once.detections, 1);
+        let twice = run_once(&["--brake-mode", "paper", "--second-look", "on"], &model);
+        assert_eq!((twice.detections, twice.in_lane), (2, 2));
+        assert_eq!(twice.brake, 1.0);
+        let twice = run_once(&[], &model);
+        assert_eq!(twice.detections, 2, "auto: on in geometric mode");
+        // A window that covers the whole frame finds the same box: fused into one.
+        let whole = run_once(
+            &["--second-look", "on", "--second-look-window", "0,0,1,1"],
+            &model,
+        );
+        assert_eq!(whole.detections, 1);
+    }
+
+    #[test]
+    fn a_bad_second_look_window_is_named() {
+        let model = detector_file("window.onnx", 6.0);
+        let load = |extra: &[&str]| {
+            let mut argv = vec!["brake-proc", "--model", model.to_str().unwrap()];
+            argv.extend_from_slice(extra);
+            let args = Args::try_parse_from(argv).unwrap();
+            load_detector(&args).map(|_| ()).unwrap_err()
+        };
+        let err = format!("{:#}", load(&["--second-look-window", "0.2,0.2,0.8"]));
+        assert!(
+            err.contains("--second-look-window has 3 value(s), expected four"),
+            "{err}"
+        );
+        let err = format!("{:#}", load(&["--second-look-window", "0.8,0.2,0.2,0.8"]));
+        assert!(
+            err.contains("--second-look-window") && err.contains("x1 < x2"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn a_nan_detector_output_is_published_invalid() {
         let model = detector_file("nan.onnx", f32::NAN);
         let cmd = run_once(&["--brake-mode", "paper"], &model);
@@ -830,6 +992,9 @@ mod tests {
             "--model",
             "--brake-mode",
             "--nms-iou",
+            "--class-scores",
+            "--second-look",
+            "--second-look-window",
             "--lane-top-x",
             "--camera-pitch-deg",
             "--speed-mps",

@@ -103,13 +103,22 @@ fn brake_proc_publishes_the_boxes_of_each_frame() {
     assert_eq!(list.version, schemas::SCHEMA_VERSION);
     assert!(list.frame_seq < seq, "{list:?}");
     assert!(list.publish_ns >= list.frame_capture_ns);
-    assert_eq!(list.count, 1, "{list:?}");
-    let b = list.boxes()[0];
-    for (got, want) in [(b.x0, 0.35), (b.y0, 0.35), (b.x1, 0.65), (b.y1, 0.65)] {
-        assert!((got - want).abs() < 1e-3, "{b:?}");
+    // The synthetic detector answers every input with the same centred box: once for the whole
+    // frame, once for the second look (default on in geometric mode), whose window
+    // (0.1875, 0.2)-(0.8125, 0.825) maps it to (0.406, 0.419)-(0.594, 0.606) of the frame.
+    assert_eq!(list.count, 2, "{list:?}");
+    let mut boxes = list.boxes().to_vec();
+    boxes.sort_by(|a, b| a.x0.total_cmp(&b.x0));
+    for (b, want) in boxes.iter().zip([
+        [0.35, 0.35, 0.65, 0.65],
+        [0.40625, 0.41875, 0.59375, 0.60625],
+    ]) {
+        for (got, want) in [b.x0, b.y0, b.x1, b.y1].into_iter().zip(want) {
+            assert!((got - want).abs() < 1e-3, "{b:?}");
+        }
+        assert_eq!((b.class, b.in_lane), (1, 1));
+        assert!(b.score > 0.99);
     }
-    assert_eq!((b.class, b.in_lane), (1, 1));
-    assert!(b.score > 0.99);
     // The default lane: bottom left, top left, top right, bottom right.
     assert_eq!(
         list.lane_polygon,

@@ -36,7 +36,7 @@ pub use model::{
     describe_rewrites, max_abs_diff, Expect, ExpectedOutput, LoadError, LoadErrorKind, Model,
     ModelFile, Optimisation, Rewrites, RunError,
 };
-pub use prep::{ImageView, PrepError, Preprocessor};
+pub use prep::{ImageView, PrepError, Preprocessor, Region, RegionError};
 pub use timing::{duration_us, elapsed_us, percentile, Every, LatencyWindow, Summary};
 
 /// Reads a raw little-endian f32 file (the `models/fixtures/*.f32` format).

@@ -7,6 +7,10 @@
 //! model's size passes through unchanged. Gray from RGB is `0.299 R + 0.587 G + 0.114 B`, computed
 //! in f32 before the resize. A gray frame for an RGB model is replicated to three channels.
 //!
+//! A preprocessor can also take a window of the frame ([`Region`]) instead of the whole: the
+//! window's pixels are resized to the model input as if they were the frame (brake-proc's
+//! second look at the road ahead, magnified).
+//!
 //! [`Preprocessor::prepare`] writes into a caller-provided buffer (the model's input tensor) and
 //! keeps its resize tables between frames: nothing is allocated per frame unless the frame size
 //! changes.
@@ -30,6 +34,78 @@ pub enum PrepError {
     },
     #[error("input buffer holds {found} values, the model input needs {expected}")]
     Buffer { expected: usize, found: usize },
+}
+
+/// Why a [`Region`] is not usable.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "region x1,y1,x2,y2 = {x1},{y1},{x2},{y2}: expected 0 <= x1 < x2 <= 1 and 0 <= y1 < y2 <= 1"
+)]
+pub struct RegionError {
+    pub x1: f32,
+    pub y1: f32,
+    pub x2: f32,
+    pub y2: f32,
+}
+
+/// A window of the frame in normalised coordinates (0..1, left→right, top→bottom).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Region {
+    pub x1: f32,
+    pub y1: f32,
+    pub x2: f32,
+    pub y2: f32,
+}
+
+impl Region {
+    /// The whole frame.
+    pub const FULL: Region = Region {
+        x1: 0.0,
+        y1: 0.0,
+        x2: 1.0,
+        y2: 1.0,
+    };
+
+    /// The region if it is a non-empty window inside the frame.
+    pub fn validated(self) -> Result<Self, RegionError> {
+        let ok = |a: f32, b: f32| (0.0..=1.0).contains(&a) && (0.0..=1.0).contains(&b) && a < b;
+        if ok(self.x1, self.x2) && ok(self.y1, self.y2) {
+            Ok(self)
+        } else {
+            Err(RegionError {
+                x1: self.x1,
+                y1: self.y1,
+                x2: self.x2,
+                y2: self.y2,
+            })
+        }
+    }
+
+    /// The pixel window `[x0, x1) x [y0, y1)` of a `width` x `height` image: edges truncated
+    /// to whole pixels (as Python's `int(x * W)`), at least one pixel each way.
+    pub fn pixels(&self, width: usize, height: usize) -> [usize; 4] {
+        let span = |a: f32, b: f32, n: usize| {
+            let start = ((a * n as f32) as usize).min(n - 1);
+            let end = ((b * n as f32) as usize).clamp(start + 1, n);
+            (start, end)
+        };
+        let (x0, x1) = span(self.x1, self.x2, width);
+        let (y0, y1) = span(self.y1, self.y2, height);
+        [x0, y0, x1, y1]
+    }
+
+    /// The window that [`Region::pixels`] takes, normalised again: where a box found in the
+    /// window's input lies in the frame.
+    pub fn snapped(&self, width: usize, height: usize) -> Region {
+        let [x0, y0, x1, y1] = self.pixels(width, height);
+        let (w, h) = (width as f32, height as f32);
+        Region {
+            x1: x0 as f32 / w,
+            y1: y0 as f32 / h,
+            x2: x1 as f32 / w,
+            y2: y1 as f32 / h,
+        }
+    }
 }
 
 /// A borrowed image: tightly packed rows, top row first.
@@ -81,8 +157,9 @@ struct Tap {
     w1: f32,
 }
 
-/// Half-pixel bilinear taps from `src` samples to `dst` samples.
-fn taps(src: usize, dst: usize, out: &mut Vec<Tap>) {
+/// Half-pixel bilinear taps from the `src` samples starting at `start` to `dst` samples (edges
+/// clamped inside the window, as resizing a crop).
+fn taps(start: usize, src: usize, dst: usize, out: &mut Vec<Tap>) {
     out.clear();
     let scale = src as f32 / dst as f32;
     for d in 0..dst {
@@ -90,7 +167,11 @@ fn taps(src: usize, dst: usize, out: &mut Vec<Tap>) {
         let i0 = (s.floor() as usize).min(src - 1);
         let i1 = (i0 + 1).min(src - 1);
         let w1 = if i1 == i0 { 0.0 } else { s - i0 as f32 };
-        out.push(Tap { i0, i1, w1 });
+        out.push(Tap {
+            i0: start + i0,
+            i1: start + i1,
+            w1,
+        });
     }
 }
 
@@ -104,10 +185,18 @@ pub struct Preprocessor {
     xs: Vec<Tap>,
     ys: Vec<Tap>,
     source: (usize, usize),
+    region: Region,
 }
 
 impl Preprocessor {
+    /// A preprocessor for the whole frame.
     pub fn new(spec: &InputSpec) -> Self {
+        Self::with_region(spec, Region::FULL)
+    }
+
+    /// A preprocessor for a window of the frame (checked with [`Region::validated`] by the
+    /// caller; an invalid one is clamped to at least one pixel).
+    pub fn with_region(spec: &InputSpec, region: Region) -> Self {
         let mut scale = [0.0; 3];
         let mut bias = [0.0; 3];
         for c in 0..spec.channels.min(3) {
@@ -121,11 +210,17 @@ impl Preprocessor {
             xs: Vec::with_capacity(spec.width),
             ys: Vec::with_capacity(spec.height),
             source: (0, 0),
+            region,
         }
     }
 
     pub fn spec(&self) -> &InputSpec {
         &self.spec
+    }
+
+    /// The window of the frame this preprocessor takes.
+    pub fn region(&self) -> Region {
+        self.region
     }
 
     /// Writes `image` as the model input into `out` (`C * H * W` values, NCHW).
@@ -137,8 +232,9 @@ impl Preprocessor {
             });
         }
         if self.source != (image.width, image.height) {
-            taps(image.width, self.spec.width, &mut self.xs);
-            taps(image.height, self.spec.height, &mut self.ys);
+            let [x0, y0, x1, y1] = self.region.pixels(image.width, image.height);
+            taps(x0, x1 - x0, self.spec.width, &mut self.xs);
+            taps(y0, y1 - y0, self.spec.height, &mut self.ys);
             self.source = (image.width, image.height);
         }
         let px = image.pixels;
@@ -341,5 +437,70 @@ mod tests {
         let mut out = vec![0.0; 120 * 160];
         prep.prepare(&image, &mut out).unwrap();
         assert!(out.iter().all(|v| (v - 128.0).abs() < 1e-3));
+    }
+
+    #[test]
+    fn a_region_is_resized_as_a_crop_of_the_frame() {
+        // 4x2 frame; the window x 0.5..1, y 0..1 is columns 2-3: [200, 40 / 0, 0].
+        let pixels = [0u8, 100, 200, 40, 20, 80, 0, 0];
+        let image = ImageView::new(PixelFormat::Gray8, 4, 2, &pixels).unwrap();
+        let region = Region {
+            x1: 0.5,
+            y1: 0.0,
+            x2: 1.0,
+            y2: 1.0,
+        };
+        let mut prep =
+            Preprocessor::with_region(&spec(InputColor::Gray, 2, 2, 0.0, 1.0 / 255.0), region);
+        let mut out = vec![0.0; 4];
+        prep.prepare(&image, &mut out).unwrap();
+        assert!(close(&out, &[200.0, 40.0, 0.0, 0.0]), "{out:?}");
+        // Upscaled 2x (1 → 2 rows, 2 → 4 columns): edges clamp inside the window, not to the
+        // frame's column 1.
+        let mut prep =
+            Preprocessor::with_region(&spec(InputColor::Gray, 2, 4, 0.0, 1.0 / 255.0), region);
+        let mut out = vec![0.0; 8];
+        let top = [0u8, 100, 200, 40];
+        let image = ImageView::new(PixelFormat::Gray8, 4, 1, &top).unwrap();
+        prep.prepare(&image, &mut out).unwrap();
+        assert!(
+            close(&out[..4], &[200.0, 160.0, 80.0, 40.0]),
+            "{:?}",
+            &out[..4]
+        );
+        assert_eq!(out[..4], out[4..]);
+    }
+
+    #[test]
+    fn region_pixels_truncate_like_python_and_snap_back() {
+        let r = Region {
+            x1: 0.1875,
+            y1: 0.2,
+            x2: 0.8125,
+            y2: 0.825,
+        };
+        assert_eq!(r.pixels(160, 120), [30, 24, 130, 99]);
+        let s = r.snapped(160, 120);
+        assert!(
+            (s.x1 - 0.1875).abs() < 1e-6 && (s.y2 - 0.825).abs() < 1e-6,
+            "{s:?}"
+        );
+        // A sliver still takes one pixel; the full region is the whole image.
+        let sliver = Region {
+            x1: 0.5,
+            y1: 0.5,
+            x2: 0.501,
+            y2: 0.501,
+        };
+        assert_eq!(sliver.pixels(10, 10), [5, 5, 6, 6]);
+        assert_eq!(Region::FULL.pixels(7, 3), [0, 0, 7, 3]);
+        assert!(r.validated().is_ok());
+        let bad = Region { x2: 0.1, ..r };
+        let err = bad.validated().unwrap_err().to_string();
+        assert!(
+            err.contains("0.1875,0.2,0.1,0.825") && err.contains("x1 < x2"),
+            "{err}"
+        );
+        assert!(Region { y2: 1.5, ..r }.validated().is_err());
     }
 }

@@ -256,9 +256,14 @@ def ssd_loss(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, targets: list[dic
 
 @torch.no_grad()
 def postprocess(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, anchors: torch.Tensor, *,
-                score_thresh: float = 0.05, nms_thresh: float = 0.45, max_det: int = 50
-                ) -> list[dict]:
-    """Decode + per-class NMS (what the Rust side does). Boxes normalised xyxy."""
+                score_thresh: float = 0.05, nms_thresh: float = 0.45, max_det: int = 50,
+                merged: bool = False) -> list[dict]:
+    """Decode + NMS (what the Rust side does). Boxes normalised xyxy.
+
+    ``merged=False``: a candidate per class, NMS per class (torchvision's SSD). ``merged=True``:
+    brake-proc's default (``--class-scores merged``): one candidate per anchor scored by the
+    summed vehicle probability (1 - background), labelled with the likelier class, one NMS.
+    """
     from torchvision.ops import batched_nms
 
     out = []
@@ -266,16 +271,72 @@ def postprocess(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, anchors: torch
     for i in range(cls_logits.shape[0]):
         boxes = decode(bbox_reg[i], anchors).clamp(0, 1)
         sc = probs[i, :, 1:]
-        keep = sc > score_thresh
-        a_idx, c_idx = torch.nonzero(keep, as_tuple=True)
-        s = sc[a_idx, c_idx]
+        if merged:
+            s_all = sc.sum(-1)
+            a_idx = torch.nonzero(s_all > score_thresh).flatten()
+            c_idx = sc[a_idx].argmax(-1)
+            s = s_all[a_idx]
+        else:
+            keep = sc > score_thresh
+            a_idx, c_idx = torch.nonzero(keep, as_tuple=True)
+            s = sc[a_idx, c_idx]
         bx = boxes[a_idx]
         if len(s) > 400:
             top = s.topk(400).indices
             a_idx, c_idx, s, bx = a_idx[top], c_idx[top], s[top], bx[top]
-        k = batched_nms(bx, s, c_idx, nms_thresh)[:max_det]
+        groups = torch.zeros_like(c_idx) if merged else c_idx
+        k = batched_nms(bx, s, groups, nms_thresh)[:max_det]
         out.append({"boxes": bx[k], "scores": s[k], "labels": c_idx[k] + 1})
     return out
+
+
+# brake-proc's default --second-look window (x1, y1, x2, y2, normalised): the road ahead, 1.6x.
+SECOND_LOOK = (0.1875, 0.2, 0.8125, 0.825)
+# A box this close (normalised to the window) to the window's edge is a cut-off view.
+WINDOW_EDGE_MARGIN = 0.01
+
+
+def window_pixels(region: tuple[float, float, float, float], width: int, height: int
+                  ) -> tuple[int, int, int, int]:
+    """The pixel window x0, y0, x1, y1 of ``region``: brake-proc's ``Region::pixels``."""
+    def span(a: float, b: float, n: int) -> tuple[int, int]:
+        start = min(int(a * n), n - 1)
+        return start, min(max(int(b * n), start + 1), n)
+    x0, x1 = span(region[0], region[2], width)
+    y0, y1 = span(region[1], region[3], height)
+    return x0, y0, x1, y1
+
+
+def crop_to_input(images01: torch.Tensor, region: tuple[float, float, float, float]
+                  ) -> tuple[torch.Tensor, tuple[float, float, float, float]]:
+    """The window of [N, C, H, W] images resized back to H x W (half-pixel bilinear, as
+    brake-proc's preprocessor) and the window snapped to whole pixels (normalised)."""
+    h, w = images01.shape[-2:]
+    x0, y0, x1, y1 = window_pixels(region, w, h)
+    crop = images01[..., y0:y1, x0:x1]
+    zoomed = F.interpolate(crop, size=(h, w), mode="bilinear", align_corners=False)
+    return zoomed, (x0 / w, y0 / h, x1 / w, y1 / h)
+
+
+def add_second_look(dets: dict, zoomed: dict, window: tuple[float, float, float, float], *,
+                    merged: bool = True, nms_thresh: float = 0.45, max_det: int = 50) -> dict:
+    """brake-proc's ``add_second_look`` for one image: the window's detections (boxes
+    normalised to the window) mapped into the frame, those cut by the window's edge dropped,
+    fused with the full frame's by NMS (over all when ``merged``, else per class)."""
+    from torchvision.ops import batched_nms
+
+    b = zoomed["boxes"]
+    m = WINDOW_EDGE_MARGIN
+    whole = (b[:, 0] > m) & (b[:, 1] > m) & (b[:, 2] < 1 - m) & (b[:, 3] < 1 - m)
+    x1, y1, x2, y2 = window
+    scale = torch.tensor([x2 - x1, y2 - y1, x2 - x1, y2 - y1])
+    shift = torch.tensor([x1, y1, x1, y1])
+    boxes = torch.cat([dets["boxes"], b[whole] * scale + shift])
+    scores = torch.cat([dets["scores"], zoomed["scores"][whole]])
+    labels = torch.cat([dets["labels"], zoomed["labels"][whole]])
+    groups = torch.zeros_like(labels) if merged else labels
+    k = batched_nms(boxes, scores, groups, nms_thresh)[:max_det]
+    return {"boxes": boxes[k], "scores": scores[k], "labels": labels[k]}
 
 
 def average_precision(scores: list[float], tp: list[bool], n_gt: int) -> float:
@@ -328,7 +389,8 @@ def in_lane_region(boxes_xyxy: torch.Tensor) -> torch.Tensor:
 
 def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0.5,
                         score_thr: float = 0.5, near_m: float = 40.0,
-                        conditions: list[str] | None = None) -> dict:
+                        conditions: list[str] | None = None,
+                        lane_dets: list[dict] | None = None) -> dict:
     """mAP@0.5 per class, and class-agnostic recall/precision for in-lane vehicles within
     ``near_m`` at ``score_thr``.
 
@@ -340,6 +402,8 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
     those overlapping (IoU >= 0.1) an in-lane GT within near_m, or whose bottom centre lies in
     brake-proc's lane region - the false alarms that braking would see. The first mixes a
     region's hits with the whole image's misses (mostly loose boxes of vehicles in other lanes).
+    ``lane_dets`` (default ``dets``): the detections for the in-lane numbers, e.g. brake-proc's
+    merged vehicle scores (``postprocess(merged=True)``) while mAP stays per class.
     """
     ap = {}
     for c in range(1, len(CLASSES)):
@@ -371,7 +435,7 @@ def evaluate_detections(dets: list[dict], gts: list[dict], *, iou_thr: float = 0
     bin_hit = [0] * (len(bin_edges) - 1)
     bin_n = [0] * (len(bin_edges) - 1)
     cond_hit: dict[str, list[int]] = {}
-    for n_img, (d, g) in enumerate(zip(dets, gts)):
+    for n_img, (d, g) in enumerate(zip(dets if lane_dets is None else lane_dets, gts)):
         keep = d["scores"] >= score_thr
         db = d["boxes"][keep]
         roi = g["in_lane"] & (g["distance"] <= near_m)

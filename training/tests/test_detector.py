@@ -7,7 +7,7 @@ from torchvision.models.detection.image_list import ImageList
 
 from dualdrive_training.detector import (MobileNetSSD, box_iou, cxcywh_to_xyxy, decode, encode,
                                          evaluate_detections, generate_anchors, in_lane_region,
-                                         ssd_loss)
+                                         postprocess, ssd_loss)
 
 
 def test_anchors_equal_torchvision_default_box_generator():
@@ -126,3 +126,23 @@ def test_recall_by_condition_names_the_condition_that_misses():
     by = r["in_lane_40m_recall_by_condition"]
     assert by["city/day/sunny"] == {"recall": 1.0, "n": 2}
     assert by["highway/night/rain"] == {"recall": 0.0, "n": 1}
+
+
+def test_merged_scores_sum_car_and_truck_like_brake_proc():
+    # The Rust test's case (brake-proc detect.rs): anchor 0 split car 0.36 / truck 0.34, anchor 1
+    # overlapping it with 0.55 in all, anchor 2 far away with background only.
+    anchors = torch.tensor([[0.3, 0.5, 0.2, 0.2], [0.31, 0.5, 0.2, 0.2], [0.7, 0.5, 0.2, 0.2]])
+    probs = torch.tensor([[0.3, 0.36, 0.34], [0.45, 0.15, 0.4], [0.98, 0.01, 0.01]])
+    cls, reg = probs.log()[None], torch.zeros(1, 3, 4)
+    assert len(postprocess(cls, reg, anchors, score_thresh=0.5)[0]["scores"]) == 0
+    d = postprocess(cls, reg, anchors, score_thresh=0.5, merged=True)[0]
+    assert d["labels"].tolist() == [1]
+    assert abs(float(d["scores"][0]) - 0.70) < 1e-5
+    assert torch.allclose(d["boxes"][0], torch.tensor([0.2, 0.4, 0.4, 0.6]), atol=1e-6)
+    # The in-lane numbers can come from other detections than mAP's.
+    g = {"boxes": torch.tensor([[0.2, 0.4, 0.4, 0.6]]), "labels": torch.tensor([2]),
+         "in_lane": torch.tensor([True]), "distance": torch.tensor([12.0])}
+    per_class = postprocess(cls, reg, anchors, score_thresh=0.05)
+    r = evaluate_detections(per_class, [g], score_thr=0.5, lane_dets=[d])
+    assert r["in_lane_40m_recall"] == 1.0
+    assert evaluate_detections(per_class, [g], score_thr=0.5)["in_lane_40m_recall"] == 0.0
