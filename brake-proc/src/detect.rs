@@ -322,23 +322,16 @@ impl Postprocessor {
                         continue;
                     }
                     self.candidates.clear();
-                    for (index, anchor) in self.anchors.iter().enumerate() {
+                    for index in 0..a {
                         let score = self.scores[index * c + class];
-                        if score > self.config.score_threshold {
-                            let rel = &bbox_regression[index * 4..index * 4 + 4];
-                            self.candidates.push(Detection {
-                                class,
-                                score,
-                                bbox: decode_box(anchor, rel, &self.weights),
-                            });
-                        }
+                        self.push_candidate(index, class, score, bbox_regression);
                     }
                     self.suppress(out);
                 }
             }
             ClassScores::Merged => {
                 self.candidates.clear();
-                for (index, anchor) in self.anchors.iter().enumerate() {
+                for index in 0..a {
                     let probs = &self.scores[index * c..index * c + c];
                     let (mut score, mut class, mut best) = (0.0f32, 0usize, f32::NEG_INFINITY);
                     for (k, &p) in probs.iter().enumerate().skip(1) {
@@ -349,13 +342,8 @@ impl Postprocessor {
                             }
                         }
                     }
-                    if class != 0 && score > self.config.score_threshold {
-                        let rel = &bbox_regression[index * 4..index * 4 + 4];
-                        self.candidates.push(Detection {
-                            class,
-                            score,
-                            bbox: decode_box(anchor, rel, &self.weights),
-                        });
+                    if class != 0 {
+                        self.push_candidate(index, class, score, bbox_regression);
                     }
                 }
                 self.suppress(out);
@@ -363,6 +351,18 @@ impl Postprocessor {
         }
         out.sort_by(|x, y| y.score.total_cmp(&x.score));
         out.truncate(self.config.max_detections);
+    }
+
+    /// Adds anchor `index`'s decoded box as a candidate of `class` if `score` passes.
+    fn push_candidate(&mut self, index: usize, class: usize, score: f32, bbox_regression: &[f32]) {
+        if score > self.config.score_threshold {
+            let rel = &bbox_regression[index * 4..index * 4 + 4];
+            self.candidates.push(Detection {
+                class,
+                score,
+                bbox: decode_box(&self.anchors[index], rel, &self.weights),
+            });
+        }
     }
 
     /// Keeps the `top_k` best candidates, suppresses overlaps and appends the rest to `out`.
