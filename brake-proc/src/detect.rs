@@ -170,7 +170,8 @@ pub fn nms(detections: &mut Vec<Detection>, iou_threshold: f32) {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ClassScores {
     /// One candidate per kept class, scored by that class's probability, NMS per class
-    /// (torchvision's `SSD.postprocess_detections`).
+    /// (torchvision's `SSD.postprocess_detections`). The default.
+    #[default]
     PerClass,
     /// One candidate per anchor, scored by the summed probability of the kept classes (for
     /// braking a car and a truck are both "a vehicle"), labelled with the likelier of them, one
@@ -178,7 +179,6 @@ pub enum ClassScores {
     /// here and two weak candidates per class: on sim-v5's held-out drives this finds more of
     /// the in-lane vehicles within 40 m at the same precision there (score >= 0.5: recall 0.748 ->
     /// 0.770, precision 0.952 -> 0.955).
-    #[default]
     Merged,
 }
 

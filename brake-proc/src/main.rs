@@ -60,20 +60,24 @@ struct Args {
     #[arg(long, value_enum, default_value_t = Mode::Geometric)]
     brake_mode: Mode,
 
-    /// How class probabilities become detections: merged (one vehicle candidate per anchor,
-    /// scored by the summed probability of the --vehicle-classes, one NMS over all) or per-class
-    /// (torchvision's SSD post-processing: a candidate and an NMS per class).
-    #[arg(long, value_enum, default_value_t = ClassScoresArg::Merged)]
+    /// How class probabilities become detections: per-class (torchvision's SSD post-processing:
+    /// a candidate and an NMS per class) or merged (one vehicle candidate per anchor, scored by
+    /// the summed probability of the --vehicle-classes, one NMS over all: at score 0.5 on
+    /// sim-v5's held-out drives in-lane recall 0.748 -> 0.770, precision there 0.952 -> 0.955;
+    /// not yet the default: the braking scenarios counted 28 false brake events instead of 21).
+    #[arg(long, value_enum, default_value_t = ClassScoresArg::PerClass)]
     class_scores: ClassScoresArg,
 
     /// Second look: also run the detector on --second-look-window, magnified to the model input,
     /// and fuse its boxes with the full frame's (NMS). Far vehicles near the road's vanishing
     /// point get more pixels: on sim-v5's held-out drives the in-lane vehicles within 40 m found
-    /// at score 0.5 go 0.77 -> 0.97 (30-40 m: 0.43 -> 0.82) at a precision there of 0.955 ->
-    /// 0.941. Costs a second inference per frame. auto: on in geometric mode, off in paper mode
-    /// (the paper's rule takes every confident in-lane vehicle as too close, so the detector's
-    /// reach is its distance threshold: seeing farther makes it brake for far cars).
-    #[arg(long, value_enum, default_value_t = SecondLook::Auto)]
+    /// at score 0.5 go 0.75 -> 0.97 (30-40 m: 0.42 -> 0.82) at a precision there of 0.952 ->
+    /// 0.941 (with --class-scores merged). Off by default: in closed loop (Table IV, seed 1) it
+    /// multiplied the false brake events (highway night rain 2 -> 48, city night rain 31 -> 58).
+    /// on: always; auto: in geometric mode only (the paper's rule takes every confident in-lane
+    /// vehicle as too close, so the detector's reach is its distance threshold). Costs a second
+    /// inference per frame.
+    #[arg(long, value_enum, default_value_t = SecondLook::Off)]
     second_look: SecondLook,
 
     /// The second look's window of the frame: x1,y1,x2,y2 (normalised). The default is the
@@ -802,7 +806,7 @@ mod tests {
         assert_eq!(cmd.brake, 1.0);
         assert_eq!((cmd.frame_seq, cmd.frames_skipped), (4, 1));
         // Below the paper threshold: detected, no braking. Logits (0, 0.8, 0): car 0.53, truck
-        // 0.24, merged vehicle score 0.76 < 0.8.
+        // 0.24 (merged vehicle score 0.76), both < 0.8.
         let model = detector_file("unsure.onnx", 0.8);
         let cmd = run_once(
             &["--brake-mode", "paper", "--score-threshold", "0.3"],
@@ -945,8 +949,10 @@ mod tests {
         let twice = run_once(&["--brake-mode", "paper", "--second-look", "on"], &model);
         assert_eq!((twice.detections, twice.in_lane), (2, 2));
         assert_eq!(twice.brake, 1.0);
-        let twice = run_once(&[], &model);
+        let twice = run_once(&["--second-look", "auto"], &model);
         assert_eq!(twice.detections, 2, "auto: on in geometric mode");
+        let once = run_once(&[], &model);
+        assert_eq!(once.detections, 1, "off by default");
         // A window that covers the whole frame finds the same box: fused into one.
         let whole = run_once(
             &["--second-look", "on", "--second-look-window", "0,0,1,1"],

@@ -60,6 +60,7 @@ fn brake_proc_publishes_the_boxes_of_each_frame() {
     let _proc = Killed(
         Command::new(env!("CARGO_BIN_EXE_brake-proc"))
             .args(["--model", model.to_str().expect("utf-8"), "--plan", "plain"])
+            .args(["--second-look", "on"])
             .current_dir(&dir)
             .env("IOX2_LOG_LEVEL", "Error")
             .stdin(Stdio::null())
@@ -104,7 +105,7 @@ fn brake_proc_publishes_the_boxes_of_each_frame() {
     assert!(list.frame_seq < seq, "{list:?}");
     assert!(list.publish_ns >= list.frame_capture_ns);
     // The synthetic detector answers every input with the same centred box: once for the whole
-    // frame, once for the second look (default on in geometric mode), whose window
+    // frame, once for the second look (`--second-look on`), whose window
     // (0.1875, 0.2)-(0.8125, 0.825) maps it to (0.406, 0.419)-(0.594, 0.606) of the frame.
     assert_eq!(list.count, 2, "{list:?}");
     let mut boxes = list.boxes().to_vec();

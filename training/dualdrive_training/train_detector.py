@@ -139,9 +139,7 @@ def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx
              batch: int = 256, score_thr: float = 0.5, neg_iou: float | None = None,
              conditions: np.ndarray | None = None) -> tuple[float, dict]:
     model.eval()
-    # mAP per class (torchvision's post-processing); the in-lane numbers with brake-proc's
-    # default merged vehicle scores.
-    dets, lane_dets, gts, losses = [], [], [], []
+    dets, gts, losses = [], [], []
     for s in range(0, len(idx), batch):
         ii = idx[s:s + batch]
         x = to_det_input(images[ii].float() / 255.0)
@@ -150,16 +148,12 @@ def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx
         lc, lb = ssd_loss(cls, reg, tg, model.anchors, neg_iou_threshold=neg_iou)
         losses.append(float(lc + lb) * len(ii))
         dets.extend(postprocess(cls, reg, model.anchors, score_thresh=0.05))
-        lane_dets.extend(postprocess(cls, reg, model.anchors, score_thresh=0.05, merged=True))
         gts.extend(tg)
     conds = [str(conditions[i]) for i in idx] if conditions is not None else None
-    metrics = evaluate_detections(dets, gts, score_thr=score_thr, conditions=conds,
-                                  lane_dets=lane_dets)
-    metrics["in_lane_scores"] = "merged"
+    metrics = evaluate_detections(dets, gts, score_thr=score_thr, conditions=conds)
     metrics["at_thresholds"] = {
         f"{t:.1f}": {k: v for k, v in evaluate_detections(dets, gts, score_thr=t,
-                                                          conditions=conds,
-                                                          lane_dets=lane_dets).items()
+                                                          conditions=conds).items()
                      if k.startswith("in_lane")}
         for t in (0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)}
     return sum(losses) / max(1, len(idx)), metrics
