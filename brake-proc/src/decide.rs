@@ -33,8 +33,17 @@ pub struct DecisionConfig {
     pub headway_start_s: f32,
     pub ttc_full_s: f32,
     pub ttc_start_s: f32,
+    /// Geometric mode: a vehicle brakes only once it has been measured in this many frames of
+    /// its track (1 = at first sight). See [`DEFAULT_CONFIRM_FRAMES`].
+    pub confirm_frames: u32,
     pub estimate: EstimateConfig,
 }
+
+/// A real vehicle is seen again in the next frame, where its distance continues the track; most
+/// of the detector's phantoms are not (seed 1, highway night rain, second look on: 7 of 14
+/// false brake events were one frame of a "car" 7-20 m ahead, each held 0.4 s by the brake
+/// hold). Two frames cost one frame (33 ms at 30 fps) of reaction to a vehicle that appears.
+pub const DEFAULT_CONFIRM_FRAMES: u32 = 2;
 
 impl Default for DecisionConfig {
     fn default() -> Self {
@@ -47,6 +56,7 @@ impl Default for DecisionConfig {
             headway_start_s: 1.5,
             ttc_full_s: 1.5,
             ttc_start_s: 3.0,
+            confirm_frames: DEFAULT_CONFIRM_FRAMES,
             estimate: EstimateConfig::default(),
         }
     }
@@ -300,11 +310,23 @@ impl Decider {
                 let ttc = plausible_ttc(&track, speed_mps);
                 decision.ttc_s = ttc;
                 let by_ttc = ramp(ttc, self.config.ttc_full_s, self.config.ttc_start_s);
-                decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
+                if track.track_frames >= self.config.confirm_frames {
+                    decision.brake = by_distance.max(by_ttc).clamp(0.0, 1.0);
+                } else if by_distance.max(by_ttc) > 0.0 {
+                    tracing::trace!(
+                        distance_m = track.distance_m,
+                        track_frames = track.track_frames,
+                        "vehicle not confirmed yet: no brake"
+                    );
+                }
             }
         }
         let (_, close_m) = distance_thresholds(&self.config, 0.0);
-        if nearest.is_some_and(|(d, _)| d <= close_m) {
+        let confirmed = match self.config.mode {
+            BrakeMode::Paper => true,
+            BrakeMode::Geometric => track.track_frames >= self.config.confirm_frames,
+        };
+        if confirmed && nearest.is_some_and(|(d, _)| d <= close_m) {
             self.close_seen = Some(time_s);
         } else if in_lane == 0 {
             let lost_close = self
@@ -352,9 +374,11 @@ mod tests {
         }
     }
 
+    /// The rules at first sight (`confirm_frames` 1); confirmation has its own tests below.
     fn decider(mode: BrakeMode) -> Decider {
         let config = DecisionConfig {
             mode,
+            confirm_frames: 1,
             ..DecisionConfig::default()
         };
         Decider::new(
@@ -370,6 +394,7 @@ mod tests {
             distance_m: 28.0,
             closing_mps: 25.0,
             ttc_s: 28.0 / 25.0,
+            track_frames: 10,
         };
         // The ego at 5.6 m/s cannot close 25 m/s on traffic in its lane: TTC 28 / 7.6 s.
         let ttc = plausible_ttc(&track, 5.6);
@@ -380,6 +405,7 @@ mod tests {
             distance_m: 20.0,
             closing_mps: 14.0,
             ttc_s: 20.0 / 14.0,
+            track_frames: 10,
         };
         assert_eq!(plausible_ttc(&stopped, 14.0), stopped.ttc_s);
         // ... and without the ego speed nothing is capped.
@@ -647,5 +673,49 @@ mod tests {
         assert!((decision.distance_m - 7.0).abs() < 0.3);
         assert_eq!(decision.confidence, 0.6);
         assert_eq!(decision.brake, 1.0);
+    }
+
+    #[test]
+    fn by_default_a_vehicle_brakes_only_once_it_is_seen_again() {
+        let cam = camera();
+        let mut d = Decider::new(
+            DecisionConfig::default(),
+            LaneRegion::default(),
+            Tracker::new(TrackConfig::default()),
+        );
+        assert_eq!(DecisionConfig::default().confirm_frames, 2);
+        let first = d.decide(&[car_at(&cam, 6.0, 0.9)], &cam, 0.0, 10.0);
+        assert_eq!(first.brake, 0.0, "first sight: {first:?}");
+        assert!(
+            (first.distance_m - 6.0).abs() < 0.3,
+            "reported all the same"
+        );
+        let again = d.decide(&[car_at(&cam, 5.8, 0.9)], &cam, 1.0 / 30.0, 10.0);
+        assert_eq!(again.brake, 1.0, "{again:?}");
+    }
+
+    #[test]
+    fn a_one_frame_phantom_brakes_never_not_even_by_the_lost_close_hold() {
+        let cam = camera();
+        let mut d = Decider::new(
+            DecisionConfig::default(),
+            LaneRegion::default(),
+            Tracker::new(TrackConfig::default()),
+        );
+        // A "car" 4 m ahead (within the lost-close distance) for one frame, then nothing.
+        assert_eq!(
+            d.decide(&[car_at(&cam, 4.0, 0.8)], &cam, 0.0, 10.0).brake,
+            0.0
+        );
+        for i in 1..20 {
+            let after = d.decide(&[], &cam, i as f64 / 30.0, 10.0);
+            assert_eq!(after.brake, 0.0, "frame {i}: {after:?}");
+        }
+        // A phantom that jumps (not continuing the track) restarts the count each time.
+        for (i, forward) in [7.0, 15.0, 6.0, 14.0].into_iter().enumerate() {
+            let t = 1.0 + i as f64 / 30.0;
+            let jump = d.decide(&[car_at(&cam, forward, 0.8)], &cam, t, 10.0);
+            assert_eq!(jump.brake, 0.0, "{forward} m: {jump:?}");
+        }
     }
 }

@@ -186,18 +186,52 @@ pub enum ClassScores {
 /// whole: a box cut by the window's edge shows part of a vehicle that the full frame sees whole.
 pub const WINDOW_EDGE_MARGIN: f32 = 0.01;
 
+/// How a second look's boxes join the full frame's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SecondLookFusion {
+    /// A box of the second look joins only where the first look saw something too: a
+    /// first-look candidate scoring above this overlaps it (IoU >= [`SUPPORT_IOU`]). 0 lets
+    /// every box join. Why: the magnified view also sees vehicles in road texture that the
+    /// full frame does not score at all (a dark wet patch on a rainy night road read as a car
+    /// 7 m ahead, 0.74, for two to four frames, where the full frame had no candidate over it
+    /// even down to 0.05), and each such phantom was a false brake event; the vehicles the
+    /// second look adds are mostly ones the first look scored too low (0.1-0.5), not ones it
+    /// missed outright (sim-v5's held-out drives, score 0.5: recall 0.965 with or without
+    /// support, phantom frames 22 -> 13 of 8,076).
+    pub support_score: f32,
+}
+
+impl Default for SecondLookFusion {
+    fn default() -> Self {
+        Self { support_score: 0.1 }
+    }
+}
+
+/// IoU at which a first-look candidate supports a second-look box (see [`SecondLookFusion`]).
+pub const SUPPORT_IOU: f32 = 0.3;
+
 /// Adds the detections of a second look at `window` of the frame (boxes normalised to the
 /// window's input) to the full frame's `detections`, then suppresses the overlaps between the
 /// two looks (one NMS over all with [`ClassScores::Merged`], per class otherwise) and keeps the
-/// `max_detections` best. Boxes cut by the window's edge are dropped: the full frame has them.
+/// `max_detections` best. Boxes cut by the window's edge are dropped (the full frame has them),
+/// and so are boxes without the first look's support: `support` holds the full frame's
+/// candidates down to `fusion.support_score` (see [`SecondLookFusion`]).
 pub fn add_second_look(
     detections: &mut Vec<Detection>,
+    support: &[Detection],
     zoomed: &[Detection],
     window: &inference::Region,
     config: &PostConfig,
+    fusion: &SecondLookFusion,
 ) {
     let (w, h) = (window.x2 - window.x1, window.y2 - window.y1);
     let m = WINDOW_EDGE_MARGIN;
+    let supported = |b: &BoxF| {
+        fusion.support_score <= 0.0
+            || support
+                .iter()
+                .any(|s| s.score > fusion.support_score && s.bbox.iou(b) >= SUPPORT_IOU)
+    };
     detections.extend(
         zoomed
             .iter()
@@ -212,7 +246,8 @@ pub fn add_second_look(
                     y2: window.y1 + d.bbox.y2 * h,
                 },
                 ..*d
-            }),
+            })
+            .filter(|d| supported(&d.bbox)),
     );
     match config.class_scores {
         ClassScores::Merged => nms(detections, config.iou_threshold),
@@ -303,6 +338,25 @@ impl Postprocessor {
     /// `cls_logits` is `[A, C]`, `bbox_regression` `[A, 4]`, both flattened. Detections of the
     /// kept classes are written to `out`, best first.
     pub fn run(&mut self, cls_logits: &[f32], bbox_regression: &[f32], out: &mut Vec<Detection>) {
+        self.run_above(
+            self.config.score_threshold,
+            cls_logits,
+            bbox_regression,
+            out,
+        );
+    }
+
+    /// [`Self::run`] keeping candidates scored above `score_threshold` instead of the
+    /// configured one. Greedy NMS handles the boxes best first, so the detections above the
+    /// configured threshold are the same as [`Self::run`]'s when this threshold is lower; the
+    /// rest are the weak candidates a second look asks for support (see [`SecondLookFusion`]).
+    pub fn run_above(
+        &mut self,
+        score_threshold: f32,
+        cls_logits: &[f32],
+        bbox_regression: &[f32],
+        out: &mut Vec<Detection>,
+    ) {
         out.clear();
         let c = self.classes;
         let a = self.anchors.len();
@@ -324,7 +378,7 @@ impl Postprocessor {
                     self.candidates.clear();
                     for index in 0..a {
                         let score = self.scores[index * c + class];
-                        self.push_candidate(index, class, score, bbox_regression);
+                        self.push_candidate(index, class, score, score_threshold, bbox_regression);
                     }
                     self.suppress(out);
                 }
@@ -343,7 +397,7 @@ impl Postprocessor {
                         }
                     }
                     if class != 0 {
-                        self.push_candidate(index, class, score, bbox_regression);
+                        self.push_candidate(index, class, score, score_threshold, bbox_regression);
                     }
                 }
                 self.suppress(out);
@@ -354,8 +408,15 @@ impl Postprocessor {
     }
 
     /// Adds anchor `index`'s decoded box as a candidate of `class` if `score` passes.
-    fn push_candidate(&mut self, index: usize, class: usize, score: f32, bbox_regression: &[f32]) {
-        if score > self.config.score_threshold {
+    fn push_candidate(
+        &mut self,
+        index: usize,
+        class: usize,
+        score: f32,
+        score_threshold: f32,
+        bbox_regression: &[f32],
+    ) {
+        if score > score_threshold {
             let rel = &bbox_regression[index * 4..index * 4 + 4];
             self.candidates.push(Detection {
                 class,
@@ -669,8 +730,14 @@ mod tests {
         }
     }
 
+    /// A second look without the support rule.
+    fn every_box() -> SecondLookFusion {
+        SecondLookFusion { support_score: 0.0 }
+    }
+
     #[test]
     fn a_second_look_maps_its_boxes_into_the_frame_and_fuses_with_the_first() {
+        let every_box = every_box();
         let window = inference::Region {
             x1: 0.25,
             y1: 0.2,
@@ -696,7 +763,7 @@ mod tests {
                 ..PostConfig::default()
             };
             let mut dets = full.clone();
-            add_second_look(&mut dets, &zoomed, &window, &config);
+            add_second_look(&mut dets, &[], &zoomed, &window, &config, &every_box);
             assert_eq!(dets.len(), 3, "{class_scores:?}: {dets:?}");
             assert_eq!(dets[0].score, 0.9, "best first");
             // The far car kept once (the near car starts at 0.6, the new one ends at 0.3), with the magnified look's score and box.
@@ -727,7 +794,104 @@ mod tests {
             max_detections: 1,
             ..PostConfig::default()
         };
-        add_second_look(&mut dets, &zoomed, &window, &one);
+        add_second_look(&mut dets, &[], &zoomed, &window, &one, &every_box);
         assert_eq!(dets.len(), 1);
+    }
+
+    #[test]
+    fn a_second_look_box_joins_only_where_the_first_look_saw_something() {
+        let window = inference::Region {
+            x1: 0.25,
+            y1: 0.2,
+            x2: 0.75,
+            y2: 0.7,
+        };
+        // Window boxes: a far car at (0.45, 0.4)-(0.55, 0.5) of the frame, and a "car" in road
+        // texture at (0.35, 0.45)-(0.65, 0.65).
+        let zoomed = vec![
+            boxed(1, 0.8, [0.4, 0.4, 0.6, 0.6]),
+            boxed(1, 0.74, [0.2, 0.5, 0.8, 0.9]),
+        ];
+        // The first look: nothing above 0.5, a weak candidate (0.2) on the far car only (IoU
+        // with the mapped box 0.63), and a 0.05 one on the texture (below the support score).
+        let support = vec![
+            boxed(1, 0.2, [0.44, 0.41, 0.54, 0.52]),
+            boxed(1, 0.05, [0.35, 0.45, 0.65, 0.65]),
+        ];
+        let config = PostConfig {
+            class_scores: ClassScores::Merged,
+            ..PostConfig::default()
+        };
+        let mut dets = Vec::new();
+        add_second_look(
+            &mut dets,
+            &support,
+            &zoomed,
+            &window,
+            &config,
+            &SecondLookFusion::default(),
+        );
+        assert_eq!(dets.len(), 1, "{dets:?}");
+        assert_eq!(dets[0].score, 0.8);
+        assert!((dets[0].bbox.y1 - 0.4).abs() < 1e-6, "{dets:?}");
+        // Support below SUPPORT_IOU does not count: the weak candidate shifted off the car.
+        let shifted = vec![boxed(1, 0.2, [0.5, 0.45, 0.6, 0.55])];
+        assert!(
+            BoxF {
+                x1: 0.45,
+                y1: 0.4,
+                x2: 0.55,
+                y2: 0.5
+            }
+            .iou(&shifted[0].bbox)
+                < SUPPORT_IOU
+        );
+        let mut dets = Vec::new();
+        let fusion = SecondLookFusion::default();
+        add_second_look(&mut dets, &shifted, &zoomed, &window, &config, &fusion);
+        assert!(dets.is_empty(), "{dets:?}");
+        // A support score of 0 lets both boxes join.
+        let mut dets = Vec::new();
+        add_second_look(&mut dets, &[], &zoomed, &window, &config, &every_box());
+        assert_eq!(dets.len(), 2, "{dets:?}");
+    }
+
+    #[test]
+    fn running_above_a_lower_threshold_adds_the_weak_candidates_only() {
+        // Two anchors at the same place: a confident car and, beside it, a weak one.
+        let anchors = vec![
+            Anchor {
+                cx: 0.3,
+                cy: 0.5,
+                w: 0.2,
+                h: 0.2,
+            },
+            Anchor {
+                cx: 0.7,
+                cy: 0.5,
+                w: 0.2,
+                h: 0.2,
+            },
+        ];
+        let logits = [0.0, 3.0, -5.0, 0.0, -1.0, -5.0]; // car 0.95 / car 0.27
+        for class_scores in [ClassScores::PerClass, ClassScores::Merged] {
+            let config = PostConfig {
+                class_scores,
+                ..PostConfig::default()
+            };
+            let mut post = Postprocessor::new(
+                anchors.clone(),
+                [10.0, 10.0, 5.0, 5.0],
+                vec![false, true, true],
+                config,
+            );
+            let (mut strong, mut all) = (Vec::new(), Vec::new());
+            post.run(&logits, &[0.0; 8], &mut strong);
+            post.run_above(0.1, &logits, &[0.0; 8], &mut all);
+            assert_eq!(strong.len(), 1, "{class_scores:?}");
+            assert_eq!(all.len(), 2, "{class_scores:?}");
+            assert_eq!(all[0], strong[0], "the strong detection first, unchanged");
+            assert!(all[1].score > 0.1 && all[1].score < 0.5);
+        }
     }
 }

@@ -12,7 +12,7 @@ pub mod ttc;
 pub use decide::{Decider, Decision, DecisionConfig};
 pub use detect::{
     add_second_look, generate_anchors, Anchor, BoxF, ClassScores, Detection, PostConfig,
-    Postprocessor,
+    Postprocessor, SecondLookFusion, SUPPORT_IOU,
 };
 pub use geometry::{Camera, EstimateConfig};
 pub use lane::LaneRegion;

@@ -17,7 +17,7 @@ use brake_proc::ttc::TrackConfig;
 use brake_proc::{
     add_second_look, detection_list, generate_anchors, lane_polygon, vehicle_mask, Camera,
     ClassScores, Decider, DecisionConfig, Detection, EstimateConfig, LaneRegion, PostConfig,
-    Postprocessor, Tracker, DEFAULT_VEHICLE_CLASSES,
+    Postprocessor, SecondLookFusion, Tracker, DEFAULT_VEHICLE_CLASSES,
 };
 use clap::Parser;
 use inference::process::{LoopArgs, Plan};
@@ -72,11 +72,12 @@ struct Args {
     /// and fuse its boxes with the full frame's (NMS). Far vehicles near the road's vanishing
     /// point get more pixels: on sim-v5's held-out drives the in-lane vehicles within 40 m found
     /// at score 0.5 go 0.75 -> 0.97 (30-40 m: 0.42 -> 0.82) at a precision there of 0.952 ->
-    /// 0.941 (with --class-scores merged). Off by default: in closed loop (Table IV, seed 1) it
-    /// multiplied the false brake events (highway night rain 2 -> 48, city night rain 31 -> 58).
-    /// on: always; auto: in geometric mode only (the paper's rule takes every confident in-lane
-    /// vehicle as too close, so the detector's reach is its distance threshold). Costs a second
-    /// inference per frame.
+    /// 0.945 (with --class-scores merged and the default --second-look-support). Off by default:
+    /// in closed loop (Table IV, PilotNet, seed 1) it still brakes more often for nothing (false
+    /// brake events 150 in the eight sessions, session 11; without the support rule and
+    /// --confirm-frames 211; one look: see the README's status table). on: always; auto: in
+    /// geometric mode only (the paper's rule takes every confident in-lane vehicle as too close,
+    /// so the detector's reach is its distance threshold). Costs a second inference per frame.
     #[arg(long, value_enum, default_value_t = SecondLook::Off)]
     second_look: SecondLook,
 
@@ -89,6 +90,13 @@ struct Args {
         default_values_t = [0.1875, 0.2, 0.8125, 0.825]
     )]
     second_look_window: Vec<f32>,
+
+    /// A box of the second look joins only where the full frame has a candidate scoring above
+    /// this that overlaps it (IoU >= 0.3); 0 lets every box join. The magnified view also
+    /// reads road texture as vehicles the full frame does not score at all (a dark wet patch
+    /// on a rainy night road: a "car" 7 m ahead for a few frames, a false brake event each).
+    #[arg(long, default_value_t = 0.1, value_name = "SCORE")]
+    second_look_support: f32,
 
     /// Score above which a detection is kept (see --class-scores).
     #[arg(long, default_value_t = 0.5)]
@@ -181,6 +189,12 @@ struct Args {
     #[arg(long, default_value_t = 0.6)]
     ttc_window_s: f32,
 
+    /// Geometric mode: brake for a vehicle only once it has been measured in this many frames
+    /// of its track (1 = at first sight). Most of the detector's phantoms last one frame; a
+    /// real vehicle is seen again in the next one (the cost: one frame of reaction).
+    #[arg(long, default_value_t = brake_proc::decide::DEFAULT_CONFIRM_FRAMES, value_name = "N")]
+    confirm_frames: u32,
+
     /// Name of this process's iceoryx2 node.
     #[arg(long, default_value = "brake-proc")]
     node_name: String,
@@ -236,8 +250,18 @@ struct Detector {
     model: Model,
     prep: Preprocessor,
     post: Postprocessor,
-    /// The second look's window and its detections (reused between frames).
-    second_look: Option<(Preprocessor, Vec<Detection>)>,
+    /// The second look's window and buffers, when it is on.
+    second_look: Option<SecondLookState>,
+}
+
+/// The second look's preprocessor (its window) and buffers reused between frames.
+struct SecondLookState {
+    prep: Preprocessor,
+    fusion: SecondLookFusion,
+    /// The second look's detections (normalised to its window).
+    zoomed: Vec<Detection>,
+    /// The first look's candidates down to the support score.
+    support: Vec<Detection>,
 }
 
 fn load_detector(args: &Args) -> Result<Detector> {
@@ -280,11 +304,13 @@ fn load_detector(args: &Args) -> Result<Detector> {
         .into_model(&expect, args.plan.into())
         .context("cannot use the detector model")?;
     let prep = Preprocessor::new(&model.metadata().input);
-    let second_look = second_look_region(args)?.map(|region| {
-        (
-            Preprocessor::with_region(&model.metadata().input, region),
-            Vec::new(),
-        )
+    let second_look = second_look_region(args)?.map(|region| SecondLookState {
+        prep: Preprocessor::with_region(&model.metadata().input, region),
+        fusion: SecondLookFusion {
+            support_score: args.second_look_support,
+        },
+        zoomed: Vec::new(),
+        support: Vec::new(),
     });
     let post = Postprocessor::new(
         anchors,
@@ -300,7 +326,8 @@ fn load_detector(args: &Args) -> Result<Detector> {
     tracing::info!(
         classes = %detection.classes.join(","),
         anchors = post.anchors().len(),
-        second_look = ?second_look.as_ref().map(|(p, _)| p.region()),
+        second_look = ?second_look.as_ref().map(|l| l.prep.region()),
+        second_look_support = ?second_look.as_ref().map(|l| l.fusion.support_score),
         "detector ready"
     );
     Ok(Detector {
@@ -340,6 +367,7 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
     };
     in_unit("score-threshold", args.score_threshold)?;
     in_unit("nms-iou", args.nms_iou)?;
+    in_unit("second-look-support", args.second_look_support)?;
     in_unit("paper-threshold", args.paper_threshold)?;
     in_unit("paper-release", args.paper_release)?;
     anyhow::ensure!(
@@ -424,6 +452,7 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
         headway_start_s: args.headway_start_s,
         ttc_full_s: args.ttc_full_s,
         ttc_start_s: args.ttc_start_s,
+        confirm_frames: args.confirm_frames.max(1),
         estimate: EstimateConfig {
             car_width_m: args.car_width_m,
             tolerance: args.estimate_tolerance,
@@ -703,14 +732,30 @@ fn infer(
         post,
         second_look,
     } = detector;
-    *inference_us = detect_in(model, prep, post, frame, detections)?;
-    if let Some((zoom_prep, zoomed)) = second_look {
-        *inference_us += detect_in(model, zoom_prep, post, frame, zoomed)?;
-        let window = zoom_prep
-            .region()
-            .snapped(frame.width as usize, frame.height as usize);
-        add_second_look(detections, zoomed, &window, post.config());
-    }
+    let Some(look) = second_look else {
+        *inference_us = detect_in(model, prep, post, None, frame, detections)?;
+        return Ok(());
+    };
+    // The first look keeps its weaker candidates too, as support for the second's boxes.
+    let threshold = post.config().score_threshold;
+    let support_score = look.fusion.support_score;
+    let low = (support_score > 0.0).then_some(support_score.min(threshold));
+    *inference_us = detect_in(model, prep, post, low, frame, &mut look.support)?;
+    detections.clear();
+    detections.extend(look.support.iter().filter(|d| d.score > threshold));
+    *inference_us += detect_in(model, &mut look.prep, post, None, frame, &mut look.zoomed)?;
+    let window = look
+        .prep
+        .region()
+        .snapped(frame.width as usize, frame.height as usize);
+    add_second_look(
+        detections,
+        &look.support,
+        &look.zoomed,
+        &window,
+        post.config(),
+        &look.fusion,
+    );
     Ok(())
 }
 
@@ -719,6 +764,7 @@ fn detect_in(
     model: &mut Model,
     prep: &mut Preprocessor,
     post: &mut Postprocessor,
+    score_threshold: Option<f32>,
     frame: &Frame,
     detections: &mut Vec<Detection>,
 ) -> Result<u32> {
@@ -731,7 +777,10 @@ fn detect_in(
         cls.iter().chain(boxes).all(|v| v.is_finite()),
         "detector output holds NaN/inf"
     );
-    post.run(cls, boxes, detections);
+    match score_threshold {
+        Some(t) => post.run_above(t, cls, boxes, detections),
+        None => post.run(cls, boxes, detections),
+    }
     Ok(took)
 }
 
@@ -774,6 +823,11 @@ mod tests {
     }
 
     fn run_once(extra: &[&str], model: &Path) -> BrakeCommand {
+        run_frames(extra, model, 1).remove(0)
+    }
+
+    /// `n` consecutive frames (seq 4, 5, ..., 1/30 s apart) through one brake-proc.
+    fn run_frames(extra: &[&str], model: &Path, n: u64) -> Vec<BrakeCommand> {
         let mut argv = vec!["brake-proc", "--model", model.to_str().unwrap()];
         argv.extend_from_slice(extra);
         let args = Args::try_parse_from(argv).unwrap();
@@ -782,17 +836,21 @@ mod tests {
         let mut decider = Decider::new(decision, lane, Tracker::new(track));
         let name = FixedText::new(detector.model.name());
         let mut detections = Vec::new();
-        process_frame(
-            &rgb_frame(4),
-            1,
-            &mut detector,
-            &mut decider,
-            &args,
-            name,
-            &mut Stats::new(),
-            &mut 0,
-            &mut detections,
-        )
+        (4..4 + n)
+            .map(|seq| {
+                process_frame(
+                    &rgb_frame(seq),
+                    1,
+                    &mut detector,
+                    &mut decider,
+                    &args,
+                    name,
+                    &mut Stats::new(),
+                    &mut 0,
+                    &mut detections,
+                )
+            })
+            .collect()
     }
 
     #[test]
@@ -848,8 +906,13 @@ mod tests {
             cmd.nearest_distance_m
         );
         assert!(cmd.ttc_s.is_infinite());
-        // 15 m/s default speed: full braking below 3 + 7.5 = 10.5 m.
-        assert_eq!(cmd.brake, 1.0);
+        // 15 m/s default speed: full braking below 3 + 7.5 = 10.5 m, once the car is confirmed
+        // (seen in two frames; --confirm-frames 1 brakes at first sight).
+        assert_eq!(cmd.brake, 0.0, "first sight");
+        let two = run_frames(&camera, &model, 2);
+        assert_eq!((two[0].brake, two[1].brake), (0.0, 1.0));
+        let first = run_once(&[&camera[..], &["--confirm-frames", "1"]].concat(), &model);
+        assert_eq!(first.brake, 1.0);
     }
 
     #[test]
@@ -953,6 +1016,13 @@ mod tests {
         assert_eq!(twice.detections, 2, "auto: on in geometric mode");
         let once = run_once(&[], &model);
         assert_eq!(once.detections, 1, "off by default");
+        // The full frame's candidate (0.995) supports the magnified copy only down to its
+        // score: asking for more support drops the copy.
+        let unsupported = run_once(
+            &["--second-look", "on", "--second-look-support", "0.999"],
+            &model,
+        );
+        assert_eq!(unsupported.detections, 1);
         // A window that covers the whole frame finds the same box: fused into one.
         let whole = run_once(
             &["--second-look", "on", "--second-look-window", "0,0,1,1"],
@@ -978,6 +1048,19 @@ mod tests {
         let err = format!("{:#}", load(&["--second-look-window", "0.8,0.2,0.2,0.8"]));
         assert!(
             err.contains("--second-look-window") && err.contains("x1 < x2"),
+            "{err}"
+        );
+        let args = Args::try_parse_from([
+            "brake-proc",
+            "--model",
+            model.to_str().unwrap(),
+            "--second-look-support",
+            "1.5",
+        ])
+        .unwrap();
+        let err = format!("{:#}", check_args(&args).unwrap_err());
+        assert!(
+            err.contains("--second-look-support is 1.5, expected a value in [0, 1]"),
             "{err}"
         );
     }

@@ -54,6 +54,9 @@ pub struct TrackState {
     pub closing_mps: f32,
     /// Seconds to collision, +inf when not closing or unknown.
     pub ttc_s: f32,
+    /// Frames with a measurement since the track (re)started; a coasted frame keeps the count.
+    /// 1 = the vehicle was seen for the first time (see `DecisionConfig::confirm_frames`).
+    pub track_frames: u32,
 }
 
 impl TrackState {
@@ -61,6 +64,7 @@ impl TrackState {
         distance_m: f32::NAN,
         closing_mps: 0.0,
         ttc_s: f32::INFINITY,
+        track_frames: 0,
     };
 }
 
@@ -71,6 +75,8 @@ pub struct Tracker {
     /// (time s, distance m), oldest first; bounded.
     samples: Vec<(f64, f32)>,
     last_time: Option<f64>,
+    /// Measurements since the track (re)started.
+    track_frames: u32,
 }
 
 const MAX_SAMPLES: usize = 64;
@@ -81,6 +87,7 @@ impl Tracker {
             config,
             samples: Vec::with_capacity(MAX_SAMPLES),
             last_time: None,
+            track_frames: 0,
         }
     }
 
@@ -122,6 +129,7 @@ impl Tracker {
                     } else {
                         f32::INFINITY
                     },
+                    track_frames: self.track_frames,
                 }
             }
             None => TrackState::NONE,
@@ -155,14 +163,20 @@ impl Tracker {
                 self.samples.clear();
             }
         }
+        if self.samples.is_empty() {
+            self.track_frames = 0;
+        }
         if self.samples.last().is_some_and(|s| s.0 == time_s) {
             // The same instant again (a lockstep world republishing its still frame while the
             // models load): no new information, so it replaces the sample instead of weighing
             // the fit by how many copies arrived - which would make a drive depend on start-up
             // timing.
             self.samples.pop();
-        } else if self.samples.len() == MAX_SAMPLES {
-            self.samples.remove(0);
+        } else {
+            self.track_frames = self.track_frames.saturating_add(1);
+            if self.samples.len() == MAX_SAMPLES {
+                self.samples.remove(0);
+            }
         }
         self.samples.push((time_s, d));
         self.last_time = Some(time_s);
@@ -193,12 +207,14 @@ impl Tracker {
                     distance_m: distance,
                     closing_mps: closing,
                     ttc_s: ttc,
+                    track_frames: self.track_frames,
                 }
             }
             None => TrackState {
                 distance_m: d,
                 closing_mps: 0.0,
                 ttc_s: f32::INFINITY,
+                track_frames: self.track_frames,
             },
         }
     }
@@ -335,5 +351,23 @@ mod tests {
         for copies in [2, 5, 8, 40] {
             assert_eq!(run(copies), once, "{copies} copies of the first frame");
         }
+    }
+
+    #[test]
+    fn track_frames_count_measurements_since_the_track_started() {
+        let mut t = Tracker::new(TrackConfig::default());
+        assert_eq!(t.update(0.0, Some(20.0)).track_frames, 1);
+        // The same instant again (a republished still frame) is not a new sighting.
+        assert_eq!(t.update(0.0, Some(20.0)).track_frames, 1);
+        assert_eq!(t.update(1.0 / 30.0, Some(19.6)).track_frames, 2);
+        assert_eq!(t.update(2.0 / 30.0, Some(19.2)).track_frames, 3);
+        // A miss coasts and keeps the count; the next sighting continues it.
+        assert_eq!(t.update(3.0 / 30.0, None).track_frames, 3);
+        assert_eq!(t.update(4.0 / 30.0, Some(18.4)).track_frames, 4);
+        // A jump restarts the track at 1.
+        assert_eq!(t.update(5.0 / 30.0, Some(6.0)).track_frames, 1);
+        // So does a gap longer than max_gap_s.
+        assert_eq!(t.update(6.0 / 30.0, Some(5.9)).track_frames, 2);
+        assert_eq!(t.update(2.0, Some(5.9)).track_frames, 1);
     }
 }

@@ -294,6 +294,10 @@ def postprocess(cls_logits: torch.Tensor, bbox_reg: torch.Tensor, anchors: torch
 SECOND_LOOK = (0.1875, 0.2, 0.8125, 0.825)
 # A box this close (normalised to the window) to the window's edge is a cut-off view.
 WINDOW_EDGE_MARGIN = 0.01
+# brake-proc --second-look-support: a second-look box joins only where a first-look candidate
+# scoring above this overlaps it by IoU >= SUPPORT_IOU (detect.rs SecondLookFusion).
+SECOND_LOOK_SUPPORT = 0.1
+SUPPORT_IOU = 0.3
 
 
 def window_pixels(region: tuple[float, float, float, float], width: int, height: int
@@ -319,11 +323,14 @@ def crop_to_input(images01: torch.Tensor, region: tuple[float, float, float, flo
 
 
 def add_second_look(dets: dict, zoomed: dict, window: tuple[float, float, float, float], *,
-                    merged: bool = True, nms_thresh: float = 0.45, max_det: int = 50) -> dict:
+                    merged: bool = True, nms_thresh: float = 0.45, max_det: int = 50,
+                    support: dict | None = None, support_score: float = 0.0) -> dict:
     """brake-proc's ``add_second_look`` for one image: the window's detections (boxes
     normalised to the window) mapped into the frame, those cut by the window's edge dropped,
-    fused with the full frame's by NMS (over all when ``merged``, else per class)."""
-    from torchvision.ops import batched_nms
+    and, when ``support_score`` > 0, those that no first-look candidate of ``support`` (scored
+    above ``support_score``) overlaps by IoU >= SUPPORT_IOU; then fused with the full frame's by
+    NMS (over all when ``merged``, else per class)."""
+    from torchvision.ops import batched_nms, box_iou
 
     b = zoomed["boxes"]
     m = WINDOW_EDGE_MARGIN
@@ -331,9 +338,18 @@ def add_second_look(dets: dict, zoomed: dict, window: tuple[float, float, float,
     x1, y1, x2, y2 = window
     scale = torch.tensor([x2 - x1, y2 - y1, x2 - x1, y2 - y1])
     shift = torch.tensor([x1, y1, x1, y1])
-    boxes = torch.cat([dets["boxes"], b[whole] * scale + shift])
-    scores = torch.cat([dets["scores"], zoomed["scores"][whole]])
-    labels = torch.cat([dets["labels"], zoomed["labels"][whole]])
+    zb = b[whole] * scale + shift
+    zs, zl = zoomed["scores"][whole], zoomed["labels"][whole]
+    if support_score > 0 and len(zb):
+        ok = torch.zeros(len(zb), dtype=torch.bool)
+        if support is not None:
+            strong = support["scores"] > support_score
+            if strong.any():
+                ok = box_iou(zb, support["boxes"][strong]).max(1).values >= SUPPORT_IOU
+        zb, zs, zl = zb[ok], zs[ok], zl[ok]
+    boxes = torch.cat([dets["boxes"], zb])
+    scores = torch.cat([dets["scores"], zs])
+    labels = torch.cat([dets["labels"], zl])
     groups = torch.zeros_like(labels) if merged else labels
     k = batched_nms(boxes, scores, groups, nms_thresh)[:max_det]
     return {"boxes": boxes[k], "scores": scores[k], "labels": labels[k]}

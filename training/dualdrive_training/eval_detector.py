@@ -6,8 +6,9 @@ loader), run on the test split of ``--data`` (the trainers' split: by drive, see
 with the trainers' evaluation: mAP@0.5 per class, and the recall / precision of in-lane vehicles
 within 40 m at each threshold in ``--thresholds``, by distance and by condition. Three ways of
 reading the outputs are compared: per class (torchvision's SSD post-processing), merged vehicle
-scores (brake-proc ``--class-scores merged``) and merged + second look (brake-proc's default:
-the detector also runs on ``--second-look``'s window, magnified, and the boxes are fused).
+scores (brake-proc ``--class-scores merged``) and merged + second look (``--second-look on``:
+the detector also runs on ``--second-look``'s window, magnified, and the boxes the full frame
+supports are fused, ``--second-look-support``).
 
 Example:
   dualdrive-eval-detector --model ../models/detector.onnx --data /work/data/sim-v5-bm \\
@@ -26,8 +27,8 @@ import torch
 
 from . import data as D
 from .detection_data import load_targets
-from .detector import (SECOND_LOOK, MobileNetSSD, add_second_look, crop_to_input,
-                       evaluate_detections, postprocess)
+from .detector import (SECOND_LOOK, SECOND_LOOK_SUPPORT, MobileNetSSD, add_second_look,
+                       crop_to_input, evaluate_detections, postprocess)
 from .errors import CheckpointError
 from .onnx_init import load_onnx_weights
 from .train_detector import to_det_input
@@ -43,6 +44,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--cache-dir", type=Path, default=None, help="decoded-frame cache")
     p.add_argument("--second-look", type=str, default=",".join(map(str, SECOND_LOOK)),
                    metavar="X1,Y1,X2,Y2", help="brake-proc's --second-look window (normalised)")
+    p.add_argument("--second-look-support", type=float, default=SECOND_LOOK_SUPPORT,
+                   metavar="SCORE", help="brake-proc's --second-look-support (0 = every box joins)")
     p.add_argument("--thresholds", type=str, default="0.3,0.4,0.5,0.55,0.6,0.7",
                    help="comma list of score thresholds")
     p.add_argument("--test-fraction", type=float, default=15 / 80)
@@ -55,6 +58,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         a.score_thresholds = [float(v) for v in a.thresholds.split(",")]
     except ValueError as e:
         p.error(f"--second-look / --thresholds: {e}")
+    if not 0 <= a.second_look_support <= 1:
+        p.error(f"--second-look-support is {a.second_look_support}, expected a score in [0, 1]")
     x1, y1, x2, y2 = a.region if len(a.region) == 4 else (0, 0, 0, 0)
     if len(a.region) != 4 or not (0 <= x1 < x2 <= 1 and 0 <= y1 < y2 <= 1):
         p.error(f"--second-look is {a.second_look}, expected X1,Y1,X2,Y2 with "
@@ -64,20 +69,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 @torch.no_grad()
 def detect_three_ways(model: MobileNetSSD, images: torch.Tensor, idx: np.ndarray,
-                      region: tuple[float, float, float, float], batch: int = 128
-                      ) -> dict[str, list[dict]]:
+                      region: tuple[float, float, float, float], batch: int = 128,
+                      support_score: float = SECOND_LOOK_SUPPORT) -> dict[str, list[dict]]:
     """Per-class, merged and merged + second-look detections of ``images[idx]``."""
     out: dict[str, list[dict]] = {"per_class": [], "merged": [], "second_look": []}
     for s in range(0, len(idx), batch):
         x = images[idx[s:s + batch]].float().div_(255.0)
         cls, reg = model(to_det_input(x))
         out["per_class"].extend(postprocess(cls, reg, model.anchors, score_thresh=0.05))
-        merged = postprocess(cls, reg, model.anchors, score_thresh=0.05, merged=True)
+        # Candidates down to the support score (0.05 floor, as the scoring's): the first look
+        # keeps its weak boxes as support for the second look's.
+        low = min(0.05, support_score) if support_score > 0 else 0.05
+        candidates = postprocess(cls, reg, model.anchors, score_thresh=low, merged=True)
+        merged = [{k: v[d["scores"] > 0.05] for k, v in d.items()} for d in candidates]
         out["merged"].extend(merged)
         zx, window = crop_to_input(x, region)
         zcls, zreg = model(to_det_input(zx))
         zoomed = postprocess(zcls, zreg, model.anchors, score_thresh=0.05, merged=True)
-        out["second_look"].extend(add_second_look(d, z, window) for d, z in zip(merged, zoomed))
+        out["second_look"].extend(
+            add_second_look(d, z, window, support=c, support_score=support_score)
+            for d, z, c in zip(merged, zoomed, candidates))
     return out
 
 
@@ -96,11 +107,13 @@ def main(argv: list[str] | None = None) -> int:
     _, _, test = D.split_by_drive(ds.drives, ds.conditions, test_fraction=a.test_fraction,
                                   val_fraction=a.val_fraction, seed=0, ticks=ds.ticks)
     log.info("%s: %d test frames of %s", a.model, len(test), a.data)
-    dets = detect_three_ways(model, ds.images, test, a.region)
+    dets = detect_three_ways(model, ds.images, test, a.region,
+                             support_score=a.second_look_support)
     gts = [targets[i] for i in test]
     conds = [str(ds.conditions[i]) for i in test]
     result: dict = {"model": str(a.model), "data": str(a.data), "test_frames": len(test),
-                    "second_look_window": list(a.region)}
+                    "second_look_window": list(a.region),
+                    "second_look_support": a.second_look_support}
     print("| reading | score | in-lane <= 40 m recall | precision there | 0-10 / 10-20 / 20-30 / "
           "30-40 m | mAP@0.5 |\n|---|---:|---:|---:|---|---:|")
     for way, lane in dets.items():

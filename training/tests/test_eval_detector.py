@@ -52,6 +52,22 @@ def test_second_look_fuses_like_brake_proc():
         assert out["labels"].tolist() == [1, 1, 2]
 
 
+def test_second_look_box_needs_the_first_looks_support_like_brake_proc():
+    # detect.rs a_second_look_box_joins_only_where_the_first_look_saw_something.
+    window = (0.25, 0.2, 0.75, 0.7)
+    zoomed = dets(box(0.8, [0.4, 0.4, 0.6, 0.6]), box(0.74, [0.2, 0.5, 0.8, 0.9]))
+    none = dets()
+    support = dets(box(0.2, [0.44, 0.41, 0.54, 0.52]), box(0.05, [0.35, 0.45, 0.65, 0.65]))
+    out = add_second_look(none, zoomed, window, support=support, support_score=0.1)
+    assert out["scores"].tolist() == pytest.approx([0.8])
+    assert torch.allclose(out["boxes"][0], torch.tensor([0.45, 0.4, 0.55, 0.5]))
+    shifted = dets(box(0.2, [0.5, 0.45, 0.6, 0.55]))
+    out = add_second_look(none, zoomed, window, support=shifted, support_score=0.1)
+    assert len(out["scores"]) == 0
+    out = add_second_look(none, zoomed, window, support=None, support_score=0.0)
+    assert len(out["scores"]) == 2
+
+
 def test_evaluation_command_scores_three_readings(tiny_dataset, tmp_path, capsys):
     out = tmp_path / "eval.json"
     rc = eval_main(["--model", str(MODELS / "detector.onnx"), "--data", str(tiny_dataset),
@@ -60,6 +76,7 @@ def test_evaluation_command_scores_three_readings(tiny_dataset, tmp_path, capsys
     assert rc == 0
     r = json.loads(out.read_text())
     assert r["second_look_window"] == list(SECOND_LOOK) and r["test_frames"] > 0
+    assert r["second_look_support"] == 0.1
     for way in ("per_class", "merged", "second_look"):
         assert set(r[way]) == {"0.30", "0.50"}
         assert "in_lane_40m_recall" in r[way]["0.50"]
@@ -70,5 +87,8 @@ def test_evaluation_command_names_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         eval_main(["--model", "x.onnx", "--data", str(tmp_path), "--second-look", "0.5,0.2,0.4,0.8"])
     assert "--second-look is 0.5,0.2,0.4,0.8" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        eval_main(["--model", "x.onnx", "--data", str(tmp_path), "--second-look-support", "1.5"])
+    assert "--second-look-support is 1.5, expected a score in [0, 1]" in capsys.readouterr().err
     assert eval_main(["--model", str(tmp_path / "missing.onnx"), "--data", str(tmp_path)]) == 2
     assert "missing.onnx: ONNX file does not exist" in capsys.readouterr().err
