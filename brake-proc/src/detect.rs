@@ -730,6 +730,16 @@ mod tests {
         }
     }
 
+    /// The second look's window in these tests: the frame's centre, 2x.
+    fn test_window() -> inference::Region {
+        inference::Region {
+            x1: 0.25,
+            y1: 0.2,
+            x2: 0.75,
+            y2: 0.7,
+        }
+    }
+
     /// A second look without the support rule.
     fn every_box() -> SecondLookFusion {
         SecondLookFusion { support_score: 0.0 }
@@ -738,12 +748,7 @@ mod tests {
     #[test]
     fn a_second_look_maps_its_boxes_into_the_frame_and_fuses_with_the_first() {
         let every_box = every_box();
-        let window = inference::Region {
-            x1: 0.25,
-            y1: 0.2,
-            x2: 0.75,
-            y2: 0.7,
-        };
+        let window = test_window();
         // Full frame: a near car low in the image, and a weak far one at the centre.
         let full = vec![
             boxed(1, 0.9, [0.3, 0.6, 0.7, 0.95]),
@@ -800,12 +805,7 @@ mod tests {
 
     #[test]
     fn a_second_look_box_joins_only_where_the_first_look_saw_something() {
-        let window = inference::Region {
-            x1: 0.25,
-            y1: 0.2,
-            x2: 0.75,
-            y2: 0.7,
-        };
+        let window = test_window();
         // Window boxes: a far car at (0.45, 0.4)-(0.55, 0.5) of the frame, and a "car" in road
         // texture at (0.35, 0.45)-(0.65, 0.65).
         let zoomed = vec![
