@@ -13,6 +13,9 @@
 //!     `d_start = 1.5 × min_gap + v × headway_start`, linear between (`v` = ego speed, so the
 //!     thresholds grow with speed like a time gap);
 //!   - TTC: 1 at or below `ttc_full`, 0 at or above `ttc_start`, linear between.
+//!
+//!   Both only for a confirmed vehicle: one measured in `confirm_frames` frames of its track
+//!   (default 2), so a one-frame phantom never brakes.
 
 use schemas::BrakeMode;
 
