@@ -190,8 +190,9 @@ struct Args {
     ttc_window_s: f32,
 
     /// Geometric mode: brake for a vehicle only once it has been measured in this many frames
-    /// of its track (1 = at first sight). Most of the detector's phantoms last one frame; a
-    /// real vehicle is seen again in the next one (the cost: one frame of reaction).
+    /// of its track (1 = at first sight). Many of the detector's phantoms last one frame (7 of
+    /// the 14 false brake events of a second-look drive, highway night rain); a real vehicle is
+    /// seen again in the next one (the cost: one frame of reaction).
     #[arg(long, default_value_t = brake_proc::decide::DEFAULT_CONFIRM_FRAMES, value_name = "N")]
     confirm_frames: u32,
 
