@@ -79,29 +79,56 @@ def load_targets(root: Path, frames: list[str], width: int, height: int,
 def augment_detection(x01: torch.Tensor, targets: list[dict], *, p: float = 0.5,
                       generator: torch.Generator | None = None,
                       zoom: tuple[float, float] = (1.0, 1.3),
-                      brightness: tuple[float, float] = (0.5, 1.5)
+                      brightness: tuple[float, float] = (0.5, 1.5),
+                      window: tuple[float, float, float, float] | None = None,
+                      window_share: float = 0.0,
+                      window_jitter: float = 0.03,
                       ) -> tuple[torch.Tensor, list[dict]]:
     """Per sample with probability p: zoom about a random centre, horizontal flip (p=0.5),
-    brightness. Boxes follow the geometry; boxes mostly outside the frame are dropped."""
+    brightness. Boxes follow the geometry; boxes mostly outside the frame are dropped.
+
+    With ``window`` (x0, y0, x1, y1, normalised) and ``window_share`` > 0, that share of the
+    samples instead shows ``window`` magnified to the whole input - brake-proc's second look -
+    with its size and centre jittered by up to ``window_jitter`` (relative), then flip and
+    brightness as above: the detector then learns the magnified view's cars and its
+    non-cars (the wet road patches it otherwise reads as cars there)."""
     import torch.nn.functional as F
 
     g = generator
     b = x01.shape[0]
-    idx = torch.nonzero(torch.rand(b, generator=g) < p).flatten()
+    if window is not None and window_share > 0:
+        wx0, wy0, wx1, wy1 = window
+        if not (0 <= wx0 < wx1 <= 1 and 0 <= wy0 < wy1 <= 1):
+            raise ValueError(f"window {window} is not x0 < x1, y0 < y1 inside [0, 1]")
+        in_window = torch.rand(b, generator=g) < window_share
+    else:
+        in_window = torch.zeros(b, dtype=torch.bool)
+    idx = torch.nonzero((torch.rand(b, generator=g) < p) | in_window).flatten()
     if len(idx) == 0:
         return x01, targets
     n = len(idx)
     z = torch.empty(n).uniform_(*zoom, generator=g)
-    half = 0.5 / z
-    cx = half + torch.rand(n, generator=g) * (1 - 2 * half)   # zoom window centre, inside
-    cy = half + torch.rand(n, generator=g) * (1 - 2 * half)
+    zx, zy = z.clone(), z.clone()
+    half_x, half_y = 0.5 / zx, 0.5 / zy
+    cx = half_x + torch.rand(n, generator=g) * (1 - 2 * half_x)   # zoom window centre, inside
+    cy = half_y + torch.rand(n, generator=g) * (1 - 2 * half_y)
+    win = in_window[idx]
+    if win.any():
+        m = int(win.sum())
+        jit = lambda: (torch.rand(m, generator=g) * 2 - 1) * window_jitter  # noqa: E731
+        size = 1 + jit()
+        wx, wy = (wx1 - wx0) * size, (wy1 - wy0) * size
+        zx[win], zy[win] = 1 / wx.clamp(max=1.0), 1 / wy.clamp(max=1.0)
+        hx, hy = 0.5 / zx[win], 0.5 / zy[win]
+        cx[win] = torch.maximum(hx, torch.minimum(1 - hx, (wx0 + wx1) / 2 + jit() * wx))
+        cy[win] = torch.maximum(hy, torch.minimum(1 - hy, (wy0 + wy1) / 2 + jit() * wy))
     flip = torch.rand(n, generator=g) < 0.5
     br = torch.empty(n).uniform_(*brightness, generator=g)
     # grid_sample: input coord = theta @ output coord, coords in [-1, 1]
     theta = torch.zeros(n, 2, 3)
-    theta[:, 0, 0] = torch.where(flip, -1.0, 1.0) / z
+    theta[:, 0, 0] = torch.where(flip, -1.0, 1.0) / zx
     theta[:, 0, 2] = (cx - 0.5) * 2
-    theta[:, 1, 1] = 1.0 / z
+    theta[:, 1, 1] = 1.0 / zy
     theta[:, 1, 2] = (cy - 0.5) * 2
     xs = x01[idx].contiguous()
     grid = F.affine_grid(theta, list(xs.shape), align_corners=False)
@@ -117,8 +144,8 @@ def augment_detection(x01: torch.Tensor, targets: list[dict], *, p: float = 0.5,
             continue
         # normalised input u -> output v = (u - c) * z + 0.5, then mirrored if flipped
         bx = boxes.clone()
-        bx[:, [0, 2]] = (bx[:, [0, 2]] - cx[k]) * z[k] + 0.5
-        bx[:, [1, 3]] = (bx[:, [1, 3]] - cy[k]) * z[k] + 0.5
+        bx[:, [0, 2]] = (bx[:, [0, 2]] - cx[k]) * zx[k] + 0.5
+        bx[:, [1, 3]] = (bx[:, [1, 3]] - cy[k]) * zy[k] + 0.5
         if flip[k]:
             bx[:, [0, 2]] = 1 - bx[:, [2, 0]]
         cl = bx.clamp(0, 1)

@@ -19,7 +19,8 @@ import torch
 
 from . import data as D
 from .detection_data import augment_detection, load_targets
-from .detector import DetectorConfig, MobileNetSSD, evaluate_detections, postprocess, ssd_loss
+from .detector import (SECOND_LOOK, DetectorConfig, MobileNetSSD, evaluate_detections,
+                       postprocess, ssd_loss)
 from .errors import CheckpointError, DualdriveError
 from .ship import DETECTOR_MEAN, DETECTOR_STD
 from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
@@ -65,6 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repeat each training frame with an in-lane vehicle within 40 m N times "
                         "per epoch (the vehicles braking depends on: mostly seen from behind, "
                         "without the headlights that make oncoming ones easy)")
+    p.add_argument("--window-share", type=_share, default=0.0, metavar="P",
+                   help="show this share of the training samples as brake-proc's second look "
+                        "sees them: --window magnified to the whole input (size and centre "
+                        "jittered 3%%), so the detector learns that view's cars and non-cars; "
+                        "0 = full frames only")
+    p.add_argument("--window", type=_window, default=SECOND_LOOK, metavar="X1,Y1,X2,Y2",
+                   help="the magnified window of --window-share (normalised; brake-proc's "
+                        "--second-look default)")
     p.add_argument("--extra-train", type=Path, action="append", default=[], metavar="DIR",
                    help="another dataset (with detections.json) whose frames only join the "
                         "training set (repeatable); validation and test stay --data's drives")
@@ -85,6 +94,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("-v", "--verbose", action="store_true")
     return p
+
+
+def _share(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside [0, 1]")
+    return v
+
+
+def _window(text: str) -> tuple[float, float, float, float]:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected four numbers X1,Y1,X2,Y2") from None
+    if len(v) != 4 or not (0 <= v[0] < v[2] <= 1 and 0 <= v[1] < v[3] <= 1):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected X1,Y1,X2,Y2 with 0 <= X1 < X2 <= 1 and 0 <= Y1 < Y2 <= 1")
+    return v  # type: ignore[return-value]
 
 
 def init_from(model: torch.nn.Module, path: Path) -> tuple[int, int]:
@@ -247,7 +277,8 @@ def train(args: argparse.Namespace) -> dict:
             idx = perm[b * args.batch_size:(b + 1) * args.batch_size].tolist()
             x01 = ds.images[idx].float().div_(255.0)
             x01, tg = augment_detection(x01, [targets[i] for i in idx], p=args.aug_prob,
-                                        generator=gen)
+                                        generator=gen, window=args.window,
+                                        window_share=args.window_share)
             lr = sched.lr(sched.progress(step, timer.elapsed()))
             set_lr(opt, lr)
             cls, reg = model(to_det_input(x01))

@@ -73,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="repeat each training frame whose |label| >= --turn-threshold this many "
                         "times per epoch (sharp turns are rare but decide closed-loop autonomy)")
     p.add_argument("--turn-threshold", type=float, default=0.25)
+    p.add_argument("--oversample-condition", type=_condition_repeat, action="append", default=[],
+                   metavar="PREFIX=N",
+                   help="repeat each training frame whose condition (road/time/weather) starts "
+                        "with PREFIX N times per epoch, after --oversample-turns (repeatable; "
+                        "e.g. highway=2: the road where the modified model lags)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from the weights of this checkpoint of the same model (a previous "
                         "run's best.pt, or a shipped .onnx such as models/pilotnet_modified.onnx) "
@@ -174,6 +179,43 @@ def metrics_by_condition(pred: torch.Tensor, y: torch.Tensor, conds: np.ndarray)
     return res
 
 
+def _condition_repeat(text: str) -> tuple[str, int]:
+    prefix, sep, n = text.partition("=")
+    try:
+        repeat = int(n)
+    except ValueError:
+        repeat = 0
+    if not sep or not prefix or repeat < 1:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected PREFIX=N with a condition prefix such as highway or "
+            f"city/night and a whole number N >= 1")
+    return prefix, repeat
+
+
+def oversample_conditions(epoch_idx: np.ndarray, conditions: np.ndarray,
+                          specs: list[tuple[str, int]]) -> np.ndarray:
+    """``epoch_idx`` with every index whose condition starts with a spec's prefix repeated
+    that spec's number of times (the first matching spec counts). A prefix that matches no
+    training frame is an error: a typo must not silently train on the plain mix."""
+    if not specs:
+        return epoch_idx
+    conds = conditions[epoch_idx]
+    repeat = np.ones(len(epoch_idx), dtype=np.int64)
+    done = np.zeros(len(epoch_idx), dtype=bool)
+    for prefix, n in specs:
+        hit = np.char.startswith(conds.astype(str), prefix) & ~done
+        if not hit.any():
+            raise DualdriveError(f"--oversample-condition {prefix}={n}: no training frame has a "
+                                 f"condition starting with {prefix!r} (found: "
+                                 f"{', '.join(sorted(set(conds.tolist())))})")
+        repeat[hit] = n
+        done |= hit
+        log.info("oversampling %d frames of %s* x%d", int(hit.sum()), prefix, n)
+    out = np.repeat(epoch_idx, repeat)
+    log.info("--oversample-condition: %d -> %d samples per epoch", len(epoch_idx), len(out))
+    return out
+
+
 def oversample_turns(train_idx: np.ndarray, labels: torch.Tensor, repeat: int,
                      threshold: float) -> np.ndarray:
     """``train_idx`` with every index whose |label| >= ``threshold`` repeated ``repeat`` times."""
@@ -216,6 +258,7 @@ def train(args: argparse.Namespace) -> dict:
         log.warning("no validation drives (too few drives): early stopping uses the training loss")
 
     tr_epoch = oversample_turns(tr, ds.steering, args.oversample_turns, args.turn_threshold)
+    tr_epoch = oversample_conditions(tr_epoch, ds.conditions, args.oversample_condition)
     model = build_steering_model(args.model).to(memory_format=torch.channels_last)
     log.info("%s: %d parameters", args.model, count_parameters(model))
     opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)

@@ -166,3 +166,47 @@ def test_training_only_frames_are_appended_with_their_own_drive_ids(tiny_dataset
                               ticks=np.zeros(1), labels_sha256="0")
     with pytest.raises(DatasetError, match="frame size differs"):
         D.with_training_only(base, [small])
+
+
+def test_window_view_is_the_second_look_magnified_view_with_its_boxes():
+    from dualdrive_training.detector import SECOND_LOOK, crop_to_input
+
+    x = torch.rand(6, 1, 120, 160, generator=torch.Generator().manual_seed(3))
+    box = torch.tensor([[0.4, 0.45, 0.55, 0.6], [0.0, 0.1, 0.1, 0.3]])  # 2nd: outside the window
+    tg = [{"boxes": box.clone(), "labels": torch.tensor([1, 2]),
+           "in_lane": torch.tensor([True, False]), "distance": torch.tensor([20.0, 9.0])}
+          for _ in range(6)]
+    g = torch.Generator().manual_seed(1)
+    y, out = augment_detection(x, tg, p=0.0, generator=g, window=SECOND_LOOK, window_share=1.0,
+                               window_jitter=0.0, brightness=(1.0, 1.0))
+    zoomed, _ = crop_to_input(x, SECOND_LOOK)
+    inner = (..., slice(2, -2), slice(2, -2))  # the crop clamps at its edge, the view does not
+    flipped = 0
+    for i in range(6):
+        same = float((y[i] - zoomed[i])[inner].abs().max()) < 1e-4
+        mirrored = float((y[i] - zoomed[i].flip(-1))[inner].abs().max()) < 1e-4
+        assert same != mirrored  # brake-proc's second-look input, or its mirror image
+        flipped += mirrored
+        # the in-window box in window coordinates (mirrored with the image); the other dropped
+        expect = torch.tensor([[0.34, 0.4, 0.58, 0.64]])
+        if mirrored:
+            expect = torch.tensor([[0.42, 0.4, 0.66, 0.64]])
+        assert torch.allclose(out[i]["boxes"], expect, atol=1e-5)
+        assert out[i]["labels"].tolist() == [1] and out[i]["distance"].tolist() == [20.0]
+    assert 0 < flipped < 6
+    # window_share 0 keeps the old stream: the same generator seed gives the same samples
+    a, _ = augment_detection(x, tg, p=0.5, generator=torch.Generator().manual_seed(4))
+    b, _ = augment_detection(x, tg, p=0.5, generator=torch.Generator().manual_seed(4),
+                             window=SECOND_LOOK, window_share=0.0)
+    assert torch.equal(a, b)
+    # about the share asked for becomes the window view, jittered within the window's size
+    many = torch.rand(400, 1, 120, 160, generator=torch.Generator().manual_seed(5))
+    one = {k: v[:1] for k, v in tg[0].items()}
+    _, jit = augment_detection(many, [one] * 400, p=0.0, window=SECOND_LOOK, window_share=0.3,
+                               generator=torch.Generator().manual_seed(6))
+    changed = [t for t in jit if not torch.equal(t["boxes"], one["boxes"])]
+    assert 0.22 < len(changed) / 400 < 0.38
+    widths = torch.cat([t["boxes"][:, 2] - t["boxes"][:, 0] for t in changed])
+    assert ((widths - 0.24).abs() <= 0.24 * 0.035).all()  # 0.15 / 0.625, size jitter 3%
+    with pytest.raises(ValueError, match="window"):
+        augment_detection(x, tg, window=(0.5, 0.2, 0.4, 0.8), window_share=0.5)

@@ -178,3 +178,46 @@ def test_select_by_val_mae_is_recorded_in_best_checkpoint(tiny_dataset, tmp_path
     rows = (out / "log.csv").read_text().splitlines()[1:]
     maes = [float(r.split(",")[3]) for r in rows]
     assert best["val_mae"] == pytest.approx(min(maes), abs=1e-5)
+
+
+def test_detector_trains_on_the_second_look_view(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "det"
+    argv = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch-size", "16",
+            "--max-steps-per-epoch", "2", "--no-progress", "--window-share", "0.5",
+            "--window", "0.2,0.2,0.8,0.8"]
+    assert train_detector.main(argv) == 0
+    assert "'window_share': 0.5" in (out / "train.log").read_text()
+    for flag, value, said in (("--window-share", "1.5", "outside [0, 1]"),
+                              ("--window", "0.8,0.2,0.2,0.8", "X1 < X2"),
+                              ("--window", "0.2,0.2,0.8", "X1 < X2")):
+        with pytest.raises(SystemExit):
+            train_detector.main(["--data", str(tiny_dataset), "--out", str(out), flag, value])
+        err = capsys.readouterr().err
+        assert flag in err and said in err
+
+
+def test_oversample_condition_repeats_only_the_named_road(tiny_dataset, tmp_path, capsys):
+    conds = np.array(["highway/day/rain", "city/day/sunny", "highway/night/clear",
+                      "city/night/rain"])
+    over = train_steering.oversample_conditions
+    assert over(np.array([0, 1, 2, 3]), conds, []).tolist() == [0, 1, 2, 3]
+    assert sorted(over(np.array([0, 1, 2, 3, 1]), conds, [("highway", 2)]).tolist()) == \
+        [0, 0, 1, 1, 2, 2, 3]
+    # the first matching prefix counts
+    assert sorted(over(np.array([0, 1, 2, 3]), conds,
+                       [("highway/day", 3), ("highway", 2)]).tolist()) == [0, 0, 0, 1, 2, 2, 3]
+    common = ["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--epochs", "1",
+              "--batch-size", "32", "--max-steps-per-epoch", "1", "--no-progress"]
+    assert train_steering.main(common + ["--out", str(tmp_path / "hw"),
+                                         "--oversample-condition", "highway=2"]) == 0
+    assert "frames of highway* x2" in (tmp_path / "hw" / "train.log").read_text()
+    # a prefix no frame has is named with the conditions found, not silently ignored
+    assert train_steering.main(common + ["--out", str(tmp_path / "typo"),
+                                         "--oversample-condition", "motorway=2"]) == 2
+    err = capsys.readouterr().err
+    assert "motorway" in err and "highway/day/sunny" in err
+    for bad in ("highway", "highway=0", "=2", "highway=two"):
+        with pytest.raises(SystemExit):
+            train_steering.main(common + ["--out", str(tmp_path / "bad"),
+                                          "--oversample-condition", bad])
+        assert "expected PREFIX=N" in capsys.readouterr().err
