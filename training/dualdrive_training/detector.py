@@ -311,14 +311,17 @@ def window_pixels(region: tuple[float, float, float, float], width: int, height:
     return x0, y0, x1, y1
 
 
-def crop_to_input(images01: torch.Tensor, region: tuple[float, float, float, float]
+def crop_to_input(images01: torch.Tensor, region: tuple[float, float, float, float],
+                  size: tuple[int, int] | None = None
                   ) -> tuple[torch.Tensor, tuple[float, float, float, float]]:
-    """The window of [N, C, H, W] images resized back to H x W (half-pixel bilinear, as
-    brake-proc's preprocessor) and the window snapped to whole pixels (normalised)."""
+    """The window of [N, C, H, W] images resized to ``size`` (the model input; default H x W)
+    with half-pixel bilinear, as brake-proc's preprocessor, and the window snapped to whole
+    pixels (normalised)."""
     h, w = images01.shape[-2:]
     x0, y0, x1, y1 = window_pixels(region, w, h)
     crop = images01[..., y0:y1, x0:x1]
-    zoomed = F.interpolate(crop, size=(h, w), mode="bilinear", align_corners=False)
+    zoomed = F.interpolate(crop, size=tuple(size or (h, w)), mode="bilinear",
+                           align_corners=False)
     return zoomed, (x0 / w, y0 / h, x1 / w, y1 / h)
 
 

@@ -27,10 +27,10 @@ import torch
 
 from . import data as D
 from .detection_data import load_targets
-from .detector import (SECOND_LOOK, SECOND_LOOK_SUPPORT, MobileNetSSD, add_second_look,
-                       crop_to_input, evaluate_detections, postprocess)
+from .detector import (SECOND_LOOK, SECOND_LOOK_SUPPORT, DetectorConfig, MobileNetSSD,
+                       add_second_look, crop_to_input, evaluate_detections, postprocess)
 from .errors import CheckpointError
-from .onnx_init import load_onnx_weights
+from .onnx_init import load_onnx_weights, onnx_input_hw
 from .train_detector import to_det_input
 
 log = logging.getLogger("dualdrive.eval_detector")
@@ -75,7 +75,8 @@ def detect_three_ways(model: MobileNetSSD, images: torch.Tensor, idx: np.ndarray
     out: dict[str, list[dict]] = {"per_class": [], "merged": [], "second_look": []}
     for s in range(0, len(idx), batch):
         x = images[idx[s:s + batch]].float().div_(255.0)
-        cls, reg = model(to_det_input(x))
+        hw = model.cfg.input_hw
+        cls, reg = model(to_det_input(x, hw))
         out["per_class"].extend(postprocess(cls, reg, model.anchors, score_thresh=0.05))
         # Candidates down to the support score (0.05 floor, as the scoring's): the first look
         # keeps its weak boxes as support for the second look's.
@@ -83,8 +84,8 @@ def detect_three_ways(model: MobileNetSSD, images: torch.Tensor, idx: np.ndarray
         candidates = postprocess(cls, reg, model.anchors, score_thresh=low, merged=True)
         merged = [{k: v[d["scores"] > 0.05] for k, v in d.items()} for d in candidates]
         out["merged"].extend(merged)
-        zx, window = crop_to_input(x, region)
-        zcls, zreg = model(to_det_input(zx))
+        zx, window = crop_to_input(x, region, size=hw)
+        zcls, zreg = model(to_det_input(zx, hw))
         zoomed = postprocess(zcls, zreg, model.anchors, score_thresh=0.05, merged=True)
         out["second_look"].extend(
             add_second_look(d, z, window, support=c, support_score=support_score)
@@ -98,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.threads:
         torch.set_num_threads(a.threads)
     try:
-        model = load_onnx_weights(MobileNetSSD(), a.model).eval()
+        model = load_onnx_weights(MobileNetSSD(DetectorConfig(input_hw=onnx_input_hw(a.model))),
+                                  a.model).eval()
     except CheckpointError as e:
         print(f"dualdrive-eval-detector: {e}", file=sys.stderr)
         return 2

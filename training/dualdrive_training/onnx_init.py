@@ -109,6 +109,9 @@ def load_onnx_weights(model: nn.Module, path: str | Path,
     except Exception as e:  # noqa: BLE001 - onnx raises many types
         raise CheckpointError(f"{path}: cannot read ONNX model ({e})") from e
     nodes = _weighted_nodes(path, proto.graph)
+    # The file's own (static) input shape: a detector fine-tuned at another --input-scale is
+    # loaded from a file exported at the old size, and the check below must feed the file that.
+    input_shape = _static_input_shape(proto.graph) or tuple(input_shape)
     modules = _execution_order(model, input_shape)
     if len(nodes) != len(modules):
         raise CheckpointError(f"{path}: {len(nodes)} Conv/Gemm/MatMul layers in the file, the "
@@ -137,6 +140,33 @@ def load_onnx_weights(model: nn.Module, path: str | Path,
     _check_against_onnxruntime(model, path, input_shape)
     log.info("weights of %d layers loaded from %s", len(modules), path)
     return model
+
+
+def _static_input_shape(graph) -> tuple[int, ...] | None:
+    """The first graph input's shape when every dimension is a fixed number, else None."""
+    if not graph.input:
+        return None
+    dims = graph.input[0].type.tensor_type.shape.dim
+    shape = tuple(int(d.dim_value) for d in dims)
+    if not shape or any(d <= 0 or dd.dim_param for d, dd in zip(shape, dims)):
+        return None
+    return shape
+
+
+def onnx_input_hw(path: str | Path) -> tuple[int, int]:
+    """Height and width of an ONNX image model's (static) input, e.g. a detector exported with
+    ``--input-scale``; (120, 160) when the file does not fix them."""
+    path = Path(path)
+    try:
+        import onnx
+
+        graph = onnx.load(str(path), load_external_data=False).graph
+    except Exception as e:  # noqa: BLE001 - onnx raises many types
+        raise CheckpointError(f"{path}: cannot read ONNX model ({e})") from e
+    shape = _static_input_shape(graph)
+    if shape is None or len(shape) != 4:
+        return 120, 160
+    return shape[2], shape[3]
 
 
 def _check_against_onnxruntime(model: nn.Module, path: Path, input_shape: tuple[int, ...]) -> None:

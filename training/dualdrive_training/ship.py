@@ -87,6 +87,9 @@ def ship_detector(model: MobileNetSSD, models_dir: str | Path, *, dataset_sha256
                     | content_metadata(dataset_content_sha256))
     frame = synthetic_frame(h, w) if fixture_frame is None else fixture_frame
     x = frame_to_input(frame, DETECTOR_MEAN, DETECTOR_STD)
+    if tuple(x.shape[-2:]) != (h, w):
+        # a detector with --input-scale: the fixture is the frame resized as brake-proc does
+        x = torch.nn.functional.interpolate(x, size=(h, w), mode="bilinear", align_corners=False)
     shapes = ex.write_fixtures(model, name, x, models_dir / "fixtures", ex.DETECTOR_OUTPUTS)
     ex.write_f32(models_dir / "fixtures" / f"{name}.anchors.f32", model.anchors)
     shapes["anchors"] = list(model.anchors.shape)

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from . import data as D
 from .detection_data import augment_detection, load_targets
@@ -74,6 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--window", type=_window, default=SECOND_LOOK, metavar="X1,Y1,X2,Y2",
                    help="the magnified window of --window-share (normalised; brake-proc's "
                         "--second-look default)")
+    p.add_argument("--input-scale", type=_scale, default=1.0, metavar="S",
+                   help="the detector's input is the frame resized S times (1.6: 120x160 -> "
+                        "192x256, bilinear as brake-proc resizes): far cars get S times the "
+                        "pixels in every feature map, at about S^2 the compute")
     p.add_argument("--extra-train", type=Path, action="append", default=[], metavar="DIR",
                    help="another dataset (with detections.json) whose frames only join the "
                         "training set (repeatable); validation and test stay --data's drives")
@@ -104,6 +109,21 @@ def _share(text: str) -> float:
     if not 0.0 <= v <= 1.0:
         raise argparse.ArgumentTypeError(f"{text} is outside [0, 1]")
     return v
+
+
+def _scale(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not 0.5 <= v <= 3.0:
+        raise argparse.ArgumentTypeError(f"{text} is outside [0.5, 3]")
+    return v
+
+
+def scaled_hw(height: int, width: int, scale: float) -> tuple[int, int]:
+    """The detector input size for frames of ``height`` x ``width`` resized ``scale`` times."""
+    return max(1, round(height * scale)), max(1, round(width * scale))
 
 
 def _window(text: str) -> tuple[float, float, float, float]:
@@ -160,7 +180,11 @@ def init_from(model: torch.nn.Module, path: Path) -> tuple[int, int]:
     return loaded, skipped
 
 
-def to_det_input(x01: torch.Tensor) -> torch.Tensor:
+def to_det_input(x01: torch.Tensor, input_hw: tuple[int, int] | None = None) -> torch.Tensor:
+    """Normalised detector input; frames of another size are first resized to ``input_hw``
+    (half-pixel bilinear, brake-proc's "stretch" resize)."""
+    if input_hw is not None and tuple(x01.shape[-2:]) != tuple(input_hw):
+        x01 = F.interpolate(x01, size=tuple(input_hw), mode="bilinear", align_corners=False)
     return ((x01 - DETECTOR_MEAN) / DETECTOR_STD).contiguous(memory_format=torch.channels_last)
 
 
@@ -172,7 +196,7 @@ def run_eval(model: MobileNetSSD, images: torch.Tensor, targets: list[dict], idx
     dets, gts, losses = [], [], []
     for s in range(0, len(idx), batch):
         ii = idx[s:s + batch]
-        x = to_det_input(images[ii].float() / 255.0)
+        x = to_det_input(images[ii].float() / 255.0, model.cfg.input_hw)
         cls, reg = model(x)
         tg = [targets[i] for i in ii]
         lc, lb = ssd_loss(cls, reg, tg, model.anchors, neg_iou_threshold=neg_iou)
@@ -236,7 +260,8 @@ def train(args: argparse.Namespace) -> dict:
                  args.oversample_in_lane, len(tr_epoch))
 
     model = MobileNetSSD(DetectorConfig(width_mult=args.width_mult,
-                                        input_hw=(ds.height, ds.width)))
+                                        input_hw=scaled_hw(ds.height, ds.width,
+                                                           args.input_scale)))
     if args.init and not args.resume:
         init_from(model, args.init)
     freeze_bn = args.freeze_bn == "yes" or (
@@ -281,7 +306,7 @@ def train(args: argparse.Namespace) -> dict:
                                         window_share=args.window_share)
             lr = sched.lr(sched.progress(step, timer.elapsed()))
             set_lr(opt, lr)
-            cls, reg = model(to_det_input(x01))
+            cls, reg = model(to_det_input(x01, model.cfg.input_hw))
             lc, lb = ssd_loss(cls, reg, tg, model.anchors, neg_iou_threshold=args.neg_iou)
             loss = lc + lb
             opt.zero_grad(set_to_none=True)
@@ -316,8 +341,10 @@ def train(args: argparse.Namespace) -> dict:
         best, bad = checkpoint_epoch(out, score, best, bad, kind="detection",
                                      model_name="detector", model=model, opt=opt, epoch=epoch,
                                      step=step, timer=timer, args=args,
-                                     best_extra={"width_mult": args.width_mult},
-                                     last_extra={"width_mult": args.width_mult})
+                                     best_extra={"width_mult": args.width_mult,
+                                                 "input_hw": list(model.cfg.input_hw)},
+                                     last_extra={"width_mult": args.width_mult,
+                                                 "input_hw": list(model.cfg.input_hw)})
         plot_curves(csvlog.read(), out / "curves.png", "detector: SSD loss",
                     [("train_loss", "train (augmented)"), ("val_loss", "validation")])
         if bad >= args.patience:
@@ -341,7 +368,7 @@ def train(args: argparse.Namespace) -> dict:
                                    *[D.sha256_file(Path(d) / "detections.json")
                                      for d in [args.data, *args.extra_train]])
     result = {"model": "detector", "parameters": n_params, "anchors": len(model.anchors),
-              "width_mult": args.width_mult, "dataset": str(args.data),
+              "width_mult": args.width_mult, "input_hw": list(model.cfg.input_hw), "dataset": str(args.data),
               "extra_train": [str(p) for p in args.extra_train],
               "dataset_sha256": ds.labels_sha256,
               "dataset_content_sha256": content_sha,
@@ -371,7 +398,7 @@ def _val_loss(model, images, targets, idx, batch: int = 256, neg_iou: float | No
     tot = 0.0
     for s in range(0, len(idx), batch):
         ii = idx[s:s + batch]
-        cls, reg = model(to_det_input(images[ii].float() / 255.0))
+        cls, reg = model(to_det_input(images[ii].float() / 255.0, model.cfg.input_hw))
         lc, lb = ssd_loss(cls, reg, [targets[i] for i in ii], model.anchors,
                           neg_iou_threshold=neg_iou)
         tot += float(lc + lb) * len(ii)

@@ -28,6 +28,17 @@ def test_crop_is_resized_like_brake_proc():
     assert torch.allclose(zoomed[0, 0, 0], torch.tensor([200.0, 160.0, 80.0, 40.0]))
 
 
+def test_crop_is_resized_to_the_model_input_like_brake_proc():
+    # a detector with --input-scale: the window goes straight to the model's input size
+    row = torch.tensor([[[[0.0, 100.0, 200.0, 40.0]]]])
+    zoomed, window = crop_to_input(torch.cat([row, row], dim=2), (0.5, 0.0, 1.0, 1.0),
+                                   size=(2, 8))
+    assert window == (0.5, 0.0, 1.0, 1.0) and zoomed.shape[-2:] == (2, 8)
+    # two columns (200, 40) over eight, half-pixel: 200 at the left edge, 40 at the right
+    assert torch.allclose(zoomed[0, 0, 0], torch.tensor(
+        [200.0, 200.0, 180.0, 140.0, 100.0, 60.0, 40.0, 40.0]))
+
+
 def box(score, xyxy, label=1):
     return score, xyxy, label
 

@@ -1,5 +1,6 @@
 """A few training steps, export, metadata, fixtures and torch-vs-ONNX parity (the CI smoke test)."""
 import json
+from pathlib import Path
 
 import numpy as np
 import onnx
@@ -11,6 +12,8 @@ from dualdrive_training.detector import MobileNetSSD
 from dualdrive_training.export import onnxruntime_outputs, read_metadata
 from dualdrive_training.make_test_models import main as make_test_models
 
+MODELS = Path(__file__).resolve().parents[2] / "models"
+
 STEERING_KEYS = {"dualdrive.task", "dualdrive.model_name", "dualdrive.input_layout",
                  "dualdrive.input_shape", "dualdrive.input_color", "dualdrive.input_resize",
                  "dualdrive.input_mean", "dualdrive.input_std", "dualdrive.dataset_sha256",
@@ -19,25 +22,25 @@ DETECTOR_KEYS = STEERING_KEYS | {"dualdrive.classes", "dualdrive.anchors",
                                  "dualdrive.box_coder_weights", "dualdrive.score_activation"}
 
 
-def _check_onnx(path, name, outputs):
+def _check_onnx(path, name, outputs, input_hw=(120, 160)):
     proto = onnx.load(str(path))
     onnx.checker.check_model(proto)
     assert proto.opset_import[0].version >= 13
     (inp,) = proto.graph.input
     assert inp.name == "input"
-    assert [d.dim_value for d in inp.type.tensor_type.shape.dim] == [1, 1, 120, 160]
+    assert [d.dim_value for d in inp.type.tensor_type.shape.dim] == [1, 1, *input_hw]
     assert [o.name for o in proto.graph.output] == list(outputs)
     meta = read_metadata(path)
     assert meta["dualdrive.model_name"] == name
     assert meta["dualdrive.input_layout"] == "NCHW"
-    assert meta["dualdrive.input_shape"] == "1,1,120,160"
+    assert meta["dualdrive.input_shape"] == ",".join(map(str, [1, 1, *input_hw]))
     json.loads(meta["dualdrive.test_metrics"])
     return meta
 
 
-def _parity(models_dir, name, outputs):
+def _parity(models_dir, name, outputs, input_hw=(120, 160)):
     fx = models_dir / "fixtures"
-    x = torch.from_numpy(np.fromfile(fx / f"{name}.input.f32", "<f4").reshape(1, 1, 120, 160))
+    x = torch.from_numpy(np.fromfile(fx / f"{name}.input.f32", "<f4").reshape(1, 1, *input_hw))
     got = onnxruntime_outputs(models_dir / f"{name}.onnx", x)
     if got is None:
         pytest.skip("onnxruntime not installed (the Rust golden test checks parity with tract)")
@@ -194,6 +197,43 @@ def test_detector_trains_on_the_second_look_view(tiny_dataset, tmp_path, capsys)
             train_detector.main(["--data", str(tiny_dataset), "--out", str(out), flag, value])
         err = capsys.readouterr().err
         assert flag in err and said in err
+
+
+def test_detector_at_an_input_scale_starts_from_the_shipped_file_and_exports_its_size(
+        tiny_dataset, tmp_path, capsys):
+    from dualdrive_training.eval_detector import main as eval_main
+    from dualdrive_training.onnx_init import onnx_input_hw
+
+    out, models = tmp_path / "det", tmp_path / "models"
+    shipped = MODELS / "detector.onnx"
+    argv = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch-size", "8",
+            "--max-steps-per-epoch", "1", "--no-progress", "--input-scale", "1.6",
+            "--init", str(shipped), "--export-dir", str(models)]
+    assert train_detector.main(argv) == 0
+    # the 120x160 file's weights loaded into the 192x256 network (checked against onnxruntime
+    # at the file's own size), and the export is a 192x256 detector with its own anchors
+    assert onnx_input_hw(shipped) == (120, 160)
+    assert onnx_input_hw(models / "detector.onnx") == (192, 256)
+    meta = _check_onnx(models / "detector.onnx", "detector", ["cls_logits", "bbox_regression"],
+                       input_hw=(192, 256))
+    spec = json.loads(meta["dualdrive.anchors"])
+    assert spec["feature_maps"] == [[48, 64], [24, 32], [12, 16], [6, 8], [3, 4]]
+    assert json.loads((out / "metrics.json").read_text())["input_hw"] == [192, 256]
+    _parity(models, "detector", ["cls_logits", "bbox_regression"], input_hw=(192, 256))
+    # the fixture input is the test frame resized as brake-proc resizes it, not a new frame
+    fixture = np.fromfile(models / "fixtures" / "detector.input.f32", "<f4")
+    assert fixture.size == 192 * 256 and np.ptp(fixture) > 0.1
+    # the evaluation reads the scaled file at its size (and its second look at that size)
+    rc = eval_main(["--model", str(models / "detector.onnx"), "--data", str(tiny_dataset),
+                    "--cache-dir", str(tmp_path / "cache"), "--thresholds", "0.5",
+                    "--threads", "1", "--out", str(tmp_path / "eval.json")])
+    assert rc == 0 and json.loads((tmp_path / "eval.json").read_text())["test_frames"] > 0
+    for bad in ("0.2", "4", "x"):
+        with pytest.raises(SystemExit):
+            train_detector.main(["--data", str(tiny_dataset), "--out", str(out),
+                                 "--input-scale", bad])
+        err = capsys.readouterr().err
+        assert "--input-scale" in err and bad in err
 
 
 def test_oversample_condition_repeats_only_the_named_road(tiny_dataset, tmp_path, capsys):
