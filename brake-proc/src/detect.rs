@@ -176,9 +176,9 @@ pub enum ClassScores {
     /// One candidate per anchor, scored by the summed probability of the kept classes (for
     /// braking a car and a truck are both "a vehicle"), labelled with the likelier of them, one
     /// NMS over all. An anchor split between car and truck (0.3 / 0.3) is a confident vehicle
-    /// here and two weak candidates per class: on sim-v5's held-out drives this finds more of
-    /// the in-lane vehicles within 40 m at the same precision there (score >= 0.5: recall 0.748 ->
-    /// 0.770, precision 0.952 -> 0.955).
+    /// here and two weak candidates per class: on sim-v5's held-out drives this found more of
+    /// the in-lane vehicles within 40 m at the same precision there with the previous 120x160
+    /// detector (score >= 0.5: recall 0.748 -> 0.770, precision 0.952 -> 0.955).
     Merged,
 }
 

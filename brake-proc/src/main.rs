@@ -62,20 +62,23 @@ struct Args {
 
     /// How class probabilities become detections: per-class (torchvision's SSD post-processing:
     /// a candidate and an NMS per class) or merged (one vehicle candidate per anchor, scored by
-    /// the summed probability of the --vehicle-classes, one NMS over all: at score 0.5 on
-    /// sim-v5's held-out drives in-lane recall 0.748 -> 0.770, precision there 0.952 -> 0.955;
-    /// not yet the default: the braking scenarios counted 28 false brake events instead of 21).
+    /// the summed probability of the --vehicle-classes, one NMS over all). With the previous
+    /// 120x160 detector it found more (score 0.5, sim-v5's held-out drives, in-lane vehicles
+    /// within 40 m: recall 0.748 -> 0.770 at a precision there of 0.952 -> 0.955) but braked
+    /// falsely more often in the braking scenarios (28 vs 21); the shipped 192x256 detector
+    /// reaches recall 0.962 at precision 0.961 per class, so per-class stays the default.
     #[arg(long, value_enum, default_value_t = ClassScoresArg::PerClass)]
     class_scores: ClassScoresArg,
 
     /// Second look: also run the detector on --second-look-window, magnified to the model input,
     /// and fuse its boxes with the full frame's (NMS). Far vehicles near the road's vanishing
-    /// point get more pixels: on sim-v5's held-out drives the in-lane vehicles within 40 m found
-    /// at score 0.5 go 0.75 -> 0.97 (30-40 m: 0.42 -> 0.82) at a precision there of 0.952 ->
-    /// 0.945 (with --class-scores merged and the default --second-look-support). Off by default:
-    /// in closed loop (Table IV, PilotNet, seed 1) it still brakes more often for nothing (false
-    /// brake events 150 in the eight sessions, session 11; without the support rule and
-    /// --confirm-frames 211; one look: see the README's status table). on: always; auto: in
+    /// point get more pixels: with the previous 120x160 detector the in-lane vehicles within
+    /// 40 m found at score 0.5 (sim-v5's held-out drives) went 0.75 -> 0.97 (30-40 m: 0.42 ->
+    /// 0.82) at a precision there of 0.952 -> 0.945 (with --class-scores merged and the default
+    /// --second-look-support), but in closed loop it braked more often for nothing (Table IV,
+    /// PilotNet, seed 1: 150 false brake events vs one look's 96). The shipped detector reads
+    /// the whole frame at 1.6x (192x256) and finds 0.96 with one look, so this stays off by
+    /// default (the README has its numbers with the shipped file). on: always; auto: in
     /// geometric mode only (the paper's rule takes every confident in-lane vehicle as too close,
     /// so the detector's reach is its distance threshold). Costs a second inference per frame.
     #[arg(long, value_enum, default_value_t = SecondLook::Off)]

@@ -899,13 +899,15 @@ mod tests {
         let path = Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("../models")
             .join(file);
-        let input = probe_input(&[1, 1, 120, 160]);
+        let file = ModelFile::read(path).expect("read");
+        // the detector's input is its own (a scaled frame, 192x256), the steering models' 120x160
+        let input = probe_input(&file.metadata().input.shape());
         let values = input
             .try_as_plain_ram()
             .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
             .expect("probe");
-        let mut model = ModelFile::read(path)
-            .and_then(|f| f.into_model_with(expect, Optimisation::Plain, rewrites))
+        let mut model = file
+            .into_model_with(expect, Optimisation::Plain, rewrites)
             .expect("load");
         model.fill_input(|x| x.copy_from_slice(&values)).unwrap();
         model.run().unwrap();
@@ -925,11 +927,11 @@ mod tests {
             outputs: vec![
                 ExpectedOutput {
                     name: Some("cls_logits".into()),
-                    shape: vec![1, 4024, 3],
+                    shape: vec![1, 10224, 3],
                 },
                 ExpectedOutput {
                     name: Some("bbox_regression".into()),
-                    shape: vec![1, 4024, 4],
+                    shape: vec![1, 10224, 4],
                 },
             ],
         };
