@@ -157,6 +157,8 @@ def onnx_input_hw(path: str | Path) -> tuple[int, int]:
     """Height and width of an ONNX image model's (static) input, e.g. a detector exported with
     ``--input-scale``; (120, 160) when the file does not fix them."""
     path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: ONNX file does not exist")
     try:
         import onnx
 

@@ -101,24 +101,21 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _share(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.0 <= v <= 1.0:
-        raise argparse.ArgumentTypeError(f"{text} is outside [0, 1]")
-    return v
+def _number_in(lo: float, hi: float):
+    """An argparse type: a number in [lo, hi], or an error naming the value and the range."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{text} is outside [{lo:g}, {hi:g}]")
+        return v
+    return parse
 
 
-def _scale(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not 0.5 <= v <= 3.0:
-        raise argparse.ArgumentTypeError(f"{text} is outside [0.5, 3]")
-    return v
+_share = _number_in(0.0, 1.0)
+_scale = _number_in(0.5, 3.0)
 
 
 def scaled_hw(height: int, width: int, scale: float) -> tuple[int, int]:

@@ -17,7 +17,8 @@ MODELS = Path(__file__).resolve().parents[2] / "models"
 
 def _fixture(name, output):
     fx = MODELS / "fixtures"
-    x = torch.from_numpy(np.fromfile(fx / f"{name}.input.f32", "<f4").reshape(1, 1, 120, 160))
+    shape = json.loads((fx / "manifest.json").read_text())[name]["shapes"]["input"]
+    x = torch.from_numpy(np.fromfile(fx / f"{name}.input.f32", "<f4").reshape(shape))
     return x, np.fromfile(fx / f"{name}.{output}.f32", "<f4")
 
 

@@ -205,15 +205,21 @@ def test_detector_at_an_input_scale_starts_from_the_shipped_file_and_exports_its
     from dualdrive_training.onnx_init import onnx_input_hw
 
     out, models = tmp_path / "det", tmp_path / "models"
-    shipped = MODELS / "detector.onnx"
-    argv = ["--data", str(tiny_dataset), "--out", str(out), "--epochs", "1", "--batch-size", "8",
-            "--max-steps-per-epoch", "1", "--no-progress", "--input-scale", "1.6",
-            "--init", str(shipped), "--export-dir", str(models)]
+    # a detector file at the frame's own size (as shipped before session 13)
+    common = ["--data", str(tiny_dataset), "--epochs", "1", "--batch-size", "8",
+              "--max-steps-per-epoch", "1", "--no-progress"]
+    assert train_detector.main(common + ["--out", str(tmp_path / "base-run"),
+                                         "--export-dir", str(tmp_path / "base")]) == 0
+    base = tmp_path / "base" / "detector.onnx"
+    argv = common + ["--out", str(out), "--input-scale", "1.6", "--init", str(base),
+                     "--export-dir", str(models)]
     assert train_detector.main(argv) == 0
     # the 120x160 file's weights loaded into the 192x256 network (checked against onnxruntime
     # at the file's own size), and the export is a 192x256 detector with its own anchors
-    assert onnx_input_hw(shipped) == (120, 160)
+    assert onnx_input_hw(base) == (120, 160)
     assert onnx_input_hw(models / "detector.onnx") == (192, 256)
+    # the shipped file is such a detector
+    assert onnx_input_hw(MODELS / "detector.onnx") == (192, 256)
     meta = _check_onnx(models / "detector.onnx", "detector", ["cls_logits", "bbox_regression"],
                        input_hw=(192, 256))
     spec = json.loads(meta["dualdrive.anchors"])
