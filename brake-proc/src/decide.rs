@@ -5,7 +5,14 @@
 //!   brake 1, else 0. Once braking, the brake stays on while that confidence is at least
 //!   `paper_release` (hysteresis; `paper_release = paper_threshold` is the paper's rule as
 //!   published): a lead car's score flickers around the threshold while it brakes ahead, and
-//!   every release had the throttle accelerate the car back into it.
+//!   every release had the throttle accelerate the car back into it. The paper's premise is that
+//!   confidence grows with proximity (true of its COCO detector on GTA V frames); ours is as
+//!   confident at 40 m as at 10 m, so an in-lane vehicle that the ground plane places beyond the
+//!   *reach* `paper_reach_m` does not count (a vehicle without a distance estimate does;
+//!   `paper_reach_m = 0` is the rule as published). The reach is a distance, not a time gap, as
+//!   the paper's proxy (a box big enough to score high) is: a reach that shrank with the speed
+//!   made the binary brake a limit cycle behind a slower car (brake, the reach shrinks, release,
+//!   accelerate, brake: 71 brake events in 2 minutes of the highway cut-in scenario).
 //! * `geometric`: the nearest in-lane vehicle by estimated distance (see [`crate::geometry`]),
 //!   tracked over time for its time to collision (see [`crate::ttc`]). Two graded levels, the
 //!   brake is the larger:
@@ -21,7 +28,7 @@ use schemas::BrakeMode;
 
 use crate::detect::Detection;
 use crate::geometry::{estimate_distance, Camera, EstimateConfig};
-use crate::lane::LaneRegion;
+use crate::lane::{EgoPath, LaneRegion};
 use crate::ttc::{TrackState, Tracker};
 
 /// Thresholds of both modes.
@@ -31,6 +38,9 @@ pub struct DecisionConfig {
     pub paper_threshold: f32,
     /// Paper mode: once braking, keep braking while the confidence is at least this.
     pub paper_release: f32,
+    /// Paper mode: only in-lane vehicles estimated within this distance (m) count; 0 = all (the
+    /// paper's rule as published). See [`DEFAULT_PAPER_REACH_M`].
+    pub paper_reach_m: f32,
     pub min_gap_m: f32,
     pub headway_full_s: f32,
     pub headway_start_s: f32,
@@ -48,12 +58,20 @@ pub struct DecisionConfig {
 /// hold). Two frames cost one frame (33 ms at 30 fps) of reaction to a vehicle that appears.
 pub const DEFAULT_CONFIRM_FRAMES: u32 = 2;
 
+/// The paper rule's reach (m): the handbrake (6 m/s² in our world) stops the car from the
+/// highway's 14 m/s in 16 m, plus a frame's reaction and the estimate's error at that range.
+/// Without it the rule stopped the car 37 m short of a vehicle it saw at 0.84 (city
+/// lead-vehicle-stops, seed 1, session 13's detector) and held it there for 55 s, until traffic
+/// ran into it.
+pub const DEFAULT_PAPER_REACH_M: f32 = 25.0;
+
 impl Default for DecisionConfig {
     fn default() -> Self {
         Self {
             mode: BrakeMode::Geometric,
             paper_threshold: 0.8,
             paper_release: 0.5,
+            paper_reach_m: DEFAULT_PAPER_REACH_M,
             min_gap_m: 3.0,
             headway_full_s: 0.5,
             headway_start_s: 1.5,
@@ -123,15 +141,20 @@ pub fn distance_thresholds(config: &DecisionConfig, speed_mps: f32) -> (f32, f32
     )
 }
 
+/// The paper rule's reach (m); `None` when it is off (all in-lane vehicles count, as published).
+pub fn paper_reach(config: &DecisionConfig) -> Option<f32> {
+    (config.paper_reach_m > 0.0).then_some(config.paper_reach_m)
+}
+
 /// How long a brake level is held at least (s) before it may drop: one missed or low-scored
 /// detection of the vehicle ahead must not release the brake for a frame (the brake would
 /// flicker on and off, and the car would not slow down).
 pub const DEFAULT_HOLD_S: f32 = 0.4;
 
 /// Once braking for a vehicle has stopped the car, the brake stays on until the vehicle is
-/// tracked farther away than the start-braking distance (it drove off), or at most this long:
-/// a vehicle right in front can be too close for the detector to see, and releasing then would
-/// roll the car into it.
+/// tracked farther away than the start-braking distance (it drove off), or it vanishes without
+/// having come within that distance, or at most this long: a vehicle right in front can be too
+/// close for the detector to see, and releasing then would roll the car into it.
 pub const STANDSTILL_HOLD_S: f64 = 10.0;
 /// A vehicle in the lane tracked within the start-braking distance at standstill (`1.5 ×
 /// min_gap`) that then vanishes is taken as too close for the detector to see (it loses a car
@@ -199,7 +222,14 @@ impl Decider {
                 let (_, d_start) = distance_thresholds(&self.config, 0.0);
                 let drove_off = distance_m.is_finite() && distance_m > d_start;
                 let expired = time_s < since || time_s - since > STANDSTILL_HOLD_S;
-                if drove_off || expired || !stopped {
+                // Gone from view without ever having been close: a vehicle farther than the
+                // start distance is not too close to see, so it left (or was a phantom). The
+                // hold had kept the car standing 10 s for such "cars" (city night rain, seed 1).
+                let seen_close = self
+                    .close_seen
+                    .is_some_and(|t| time_s >= t && time_s - t <= STANDSTILL_HOLD_S);
+                let vanished = !distance_m.is_finite() && !seen_close;
+                if drove_off || expired || vanished || !stopped {
                     self.standstill_since = None;
                     level
                 } else {
@@ -224,8 +254,7 @@ impl Decider {
         level
     }
 
-    /// `vehicles` are the vehicle detections after NMS; `camera` of this frame; `time_s` the
-    /// frame's world time; `speed_mps` the ego speed.
+    /// [`Self::decide_on_path`] with the lane straight ahead.
     pub fn decide(
         &mut self,
         vehicles: &[Detection],
@@ -233,30 +262,70 @@ impl Decider {
         time_s: f64,
         speed_mps: f32,
     ) -> Decision {
+        self.decide_on_path(vehicles, camera, time_s, speed_mps, EgoPath::STRAIGHT)
+    }
+
+    /// `vehicles` are the vehicle detections after NMS; `camera` of this frame; `time_s` the
+    /// frame's world time; `speed_mps` the ego speed; `path` the ego's predicted path, along
+    /// which the lane region bends.
+    pub fn decide_on_path(
+        &mut self,
+        vehicles: &[Detection],
+        camera: &Camera,
+        time_s: f64,
+        speed_mps: f32,
+        path: EgoPath,
+    ) -> Decision {
         let mut in_lane = 0u32;
+        // Without a usable camera no distance is trusted (the tracker gets none either).
+        let usable = camera.is_usable();
+        let reach = usable.then(|| paper_reach(&self.config)).flatten();
+        // Paper mode: the most confident in-lane vehicle within the reach.
         let mut most_confident: Option<&Detection> = None;
         let mut nearest: Option<(f32, &Detection)> = None;
         let mut lowest: Option<&Detection> = None;
         for det in vehicles.iter() {
-            if !self.lane.contains_box(&det.bbox) {
+            let estimate = if usable {
+                estimate_distance(camera, &det.bbox, &self.config.estimate)
+            } else {
+                None
+            };
+            let distance_m = estimate.map(|e| e.distance_m);
+            if !self
+                .lane
+                .contains_box_on_path(&det.bbox, &path, camera, distance_m)
+            {
                 tracing::trace!(
                     score = det.score,
                     x1 = det.bbox.x1,
                     y1 = det.bbox.y1,
                     x2 = det.bbox.x2,
                     y2 = det.bbox.y2,
+                    distance_m = ?distance_m,
+                    path_curvature_1pm = path.curvature_1pm,
                     "vehicle outside the lane"
                 );
                 continue;
             }
             in_lane += 1;
-            if most_confident.is_none_or(|m| det.score > m.score) {
-                most_confident = Some(det);
-            }
             if lowest.is_none_or(|l| det.bbox.y2 > l.bbox.y2) {
                 lowest = Some(det);
             }
-            if let Some(e) = estimate_distance(camera, &det.bbox, &self.config.estimate) {
+            let within_reach = match (reach, estimate) {
+                (Some(r), Some(e)) => e.distance_m <= r,
+                _ => true,
+            };
+            if !within_reach && self.config.mode == BrakeMode::Paper {
+                tracing::trace!(
+                    score = det.score,
+                    reach_m = reach,
+                    "paper rule: in-lane vehicle beyond the reach"
+                );
+            }
+            if within_reach && most_confident.is_none_or(|m| det.score > m.score) {
+                most_confident = Some(det);
+            }
+            if let Some(e) = estimate {
                 tracing::trace!(
                     score = det.score,
                     x1 = det.bbox.x1,
@@ -267,6 +336,7 @@ impl Decider {
                     ground_m = ?e.ground_m,
                     width_m = ?e.width_m,
                     rule = ?e.rule,
+                    path_curvature_1pm = path.curvature_1pm,
                     "in-lane vehicle"
                 );
                 if nearest.is_none_or(|(d, _)| e.distance_m < d) {
@@ -274,6 +344,12 @@ impl Decider {
                 }
             }
         }
+        // Coasting through misses closes no faster than the ego can (see plausible_ttc).
+        self.tracker.set_max_closing(if speed_mps.is_finite() {
+            speed_mps.max(0.0) + MAX_CLOSING_OVER_EGO_MPS
+        } else {
+            f32::INFINITY
+        });
         let track = if camera.is_usable() {
             self.tracker.update(time_s, nearest.map(|(d, _)| d))
         } else {
@@ -489,6 +565,45 @@ mod tests {
     }
 
     #[test]
+    fn a_vehicle_that_vanishes_far_away_does_not_hold_a_stopped_car() {
+        let cam = camera();
+        // Paper mode: braking for a "car" 6 m ahead brings the car to a stop ...
+        let mut d = decider(BrakeMode::Paper).with_hold(0.0);
+        assert_eq!(
+            d.decide(&[car_at(&cam, 6.0, 0.95)], &cam, 0.0, 3.0).brake,
+            1.0
+        );
+        assert_eq!(
+            d.decide(&[car_at(&cam, 6.0, 0.95)], &cam, 0.1, 0.3).brake,
+            1.0
+        );
+        // ... then it is gone, never having come within the 4.5 m start distance: released
+        // once the tracker stops coasting it, not STANDSTILL_HOLD_S later.
+        let released = (1..=20)
+            .map(|k| 0.1 + 0.1 * f64::from(k))
+            .find(|&t| d.decide(&[], &cam, t, 0.0).brake == 0.0);
+        assert!(
+            released.is_some_and(|t| t < 1.0),
+            "paper: released at {released:?}"
+        );
+        // Geometric: braking for a car 5 m ahead at 3 m/s; the hold carries the brake into
+        // the stop, where the car has vanished.
+        let mut d = decider(BrakeMode::Geometric).with_hold(0.4);
+        assert!(d.decide(&[car_at(&cam, 5.0, 0.95)], &cam, 0.0, 3.0).brake > 0.0);
+        assert!(
+            d.decide(&[], &cam, 0.1, 0.3).brake > 0.0,
+            "held into the stop"
+        );
+        let released = (1..=20)
+            .map(|k| 0.1 + 0.1 * f64::from(k))
+            .find(|&t| d.decide(&[], &cam, t, 0.0).brake == 0.0);
+        assert!(
+            released.is_some_and(|t| t < 1.0),
+            "geometric: released at {released:?}"
+        );
+    }
+
+    #[test]
     fn a_vehicle_lost_at_close_range_keeps_the_brake_on_until_the_car_stops() {
         let cam = camera();
         for mode in [BrakeMode::Paper, BrakeMode::Geometric] {
@@ -578,6 +693,86 @@ mod tests {
             (decision.brake, decision.in_lane, decision.detections),
             (0.0, 0, 1)
         );
+    }
+
+    #[test]
+    fn in_a_curve_the_lane_follows_the_ego_path() {
+        let cam = camera();
+        // The ego at 5 m/s turning right on a 20 m radius; a car parked straight ahead 10 m away
+        // (the path is 2.7 m to its right there).
+        let path = EgoPath::from_motion(5.0, 5.0 / 20.0);
+        let parked = car_at(&cam, 10.0, 0.95);
+        for mode in [BrakeMode::Geometric, BrakeMode::Paper] {
+            let mut straight = decider(mode).with_hold(0.0);
+            let d = straight.decide(&[parked], &cam, 0.0, 5.0);
+            assert!(
+                d.brake > 0.0 && d.in_lane == 1,
+                "{mode:?}: straight ahead: {d:?}"
+            );
+            let mut bent = decider(mode).with_hold(0.0);
+            let d = bent.decide_on_path(&[parked], &cam, 0.0, 5.0, path);
+            assert_eq!((d.brake, d.in_lane), (0.0, 0), "{mode:?}: along the path");
+            // A car stopped on the path 10 m ahead brakes.
+            let (u1, v) = cam
+                .project_ground(10.0, path.lateral_at(10.0).unwrap() - 0.9)
+                .unwrap();
+            let (u2, _) = cam
+                .project_ground(10.0, path.lateral_at(10.0).unwrap() + 0.9)
+                .unwrap();
+            let on_path = Detection {
+                bbox: BoxF {
+                    x1: u1 / cam.width_px,
+                    y1: (v - 50.0) / cam.height_px,
+                    x2: u2 / cam.width_px,
+                    y2: v / cam.height_px,
+                },
+                ..parked
+            };
+            let d = bent.decide_on_path(&[on_path], &cam, 0.1, 5.0, path);
+            assert!(
+                d.brake > 0.0 && d.in_lane == 1,
+                "{mode:?}: on the path: {d:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn paper_mode_ignores_a_confident_vehicle_beyond_its_reach() {
+        let cam = camera();
+        let far = car_at(&cam, 37.0, 0.84);
+        assert_eq!(paper_reach(&DecisionConfig::default()), Some(25.0));
+        let mut d = decider(BrakeMode::Paper).with_hold(0.0);
+        let decision = d.decide(&[far], &cam, 0.0, 6.0);
+        assert_eq!((decision.brake, decision.in_lane), (0.0, 1));
+        assert_eq!(
+            decision.confidence, 0.0,
+            "no vehicle within the reach decided"
+        );
+        // A car 20 m ahead is too close; the nearer one decides over a farther, more confident
+        // one; the reach does not depend on the speed.
+        let near = car_at(&cam, 20.0, 0.82);
+        for speed in [0.0, 6.0, 14.0] {
+            let decision = d.decide(&[car_at(&cam, 37.0, 0.97), near], &cam, 0.1, speed);
+            assert_eq!(
+                (decision.brake, decision.confidence),
+                (1.0, 0.82),
+                "at {speed} m/s"
+            );
+        }
+        // Reach 0 is the paper's rule as published: every confident in-lane vehicle counts.
+        let mut published = decider(BrakeMode::Paper).with_hold(0.0);
+        published.config.paper_reach_m = 0.0;
+        assert_eq!(paper_reach(&published.config), None);
+        assert_eq!(published.decide(&[far], &cam, 0.0, 6.0).brake, 1.0);
+        // Without a usable camera no distance is trusted, and the rule is as published too.
+        let mut blind = decider(BrakeMode::Paper).with_hold(0.0);
+        let no_camera = Camera::from_hfov(640.0, 480.0, 70.0, f32::NAN, 0.0);
+        assert!(!no_camera.is_usable());
+        assert_eq!(blind.decide(&[far], &no_camera, 0.0, 6.0).brake, 1.0);
+        // The geometric mode does not use the paper's reach.
+        let mut geometric = decider(BrakeMode::Geometric).with_hold(0.0);
+        geometric.config.paper_reach_m = 100.0;
+        assert_eq!(geometric.decide(&[far], &cam, 0.0, 6.0).brake, 0.0);
     }
 
     #[test]

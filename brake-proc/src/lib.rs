@@ -9,13 +9,13 @@ pub mod lane;
 pub mod publish;
 pub mod ttc;
 
-pub use decide::{Decider, Decision, DecisionConfig};
+pub use decide::{Decider, Decision, DecisionConfig, DEFAULT_PAPER_REACH_M};
 pub use detect::{
     add_second_look, generate_anchors, Anchor, BoxF, ClassScores, Detection, PostConfig,
     Postprocessor, SecondLookFusion, SUPPORT_IOU,
 };
 pub use geometry::{Camera, EstimateConfig};
-pub use lane::LaneRegion;
+pub use lane::{EgoPath, LaneRegion};
 pub use publish::{detection_list, lane_polygon};
 pub use ttc::{TrackConfig, Tracker};
 

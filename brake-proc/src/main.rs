@@ -16,8 +16,9 @@ use anyhow::{Context, Result};
 use brake_proc::ttc::TrackConfig;
 use brake_proc::{
     add_second_look, detection_list, generate_anchors, lane_polygon, vehicle_mask, Camera,
-    ClassScores, Decider, DecisionConfig, Detection, EstimateConfig, LaneRegion, PostConfig,
-    Postprocessor, SecondLookFusion, Tracker, DEFAULT_VEHICLE_CLASSES,
+    ClassScores, Decider, DecisionConfig, Detection, EgoPath, EstimateConfig, LaneRegion,
+    PostConfig, Postprocessor, SecondLookFusion, Tracker, DEFAULT_PAPER_REACH_M,
+    DEFAULT_VEHICLE_CLASSES,
 };
 use clap::Parser;
 use inference::process::{LoopArgs, Plan};
@@ -124,6 +125,14 @@ struct Args {
     #[arg(long, default_value_t = 0.5)]
     paper_release: f32,
 
+    /// Paper mode: only in-lane vehicles that the ground-plane estimate places within this
+    /// distance count; 0 = every in-lane vehicle, the paper's rule as published. The paper took
+    /// the detector's confidence for proximity; ours is as confident at 40 m as at 10 m, and
+    /// without a reach the rule stopped the car 37 m short of a vehicle and held it there until
+    /// traffic ran into it. Vehicles without an estimate always count.
+    #[arg(long, default_value_t = DEFAULT_PAPER_REACH_M, value_name = "M")]
+    paper_reach_m: f32,
+
     /// Lane region: y of the top edge (normalised, 0 = top of the image).
     #[arg(long, default_value_t = 0.45)]
     lane_top_y: f32,
@@ -139,6 +148,12 @@ struct Args {
     /// Lane region: left,right x of the bottom edge (normalised).
     #[arg(long, value_delimiter = ',', default_values_t = [0.1, 0.9], allow_negative_numbers = true)]
     lane_bottom_x: Vec<f32>,
+
+    /// Keep the lane region straight ahead even where frames carry the ego's yaw rate (the
+    /// simulator does). By default the region bends along the path that the yaw rate and speed
+    /// predict, so that a car parked on the outside of a curve ahead is not in the lane.
+    #[arg(long)]
+    straight_lane: bool,
 
     /// Camera height above the road in metres, used when the frame does not carry its camera
     /// (the defaults are the simulator's hood camera).
@@ -400,6 +415,7 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
         ("min-gap-m", args.min_gap_m),
         ("headway-full-s", args.headway_full_s),
         ("ttc-full-s", args.ttc_full_s),
+        ("paper-reach-m", args.paper_reach_m),
     ] {
         anyhow::ensure!(
             v.is_finite() && v >= 0.0,
@@ -451,6 +467,7 @@ fn check_args(args: &Args) -> Result<(LaneRegion, DecisionConfig, TrackConfig)> 
         mode: args.brake_mode.into(),
         paper_threshold: args.paper_threshold,
         paper_release: args.paper_release,
+        paper_reach_m: args.paper_reach_m,
         min_gap_m: args.min_gap_m,
         headway_full_s: args.headway_full_s,
         headway_start_s: args.headway_start_s,
@@ -652,7 +669,8 @@ fn process_frame(
                 args.speed_mps
             };
             let time_s = frame.world_ns as f64 * 1e-9;
-            let d = decider.decide(detections, &camera, time_s, speed);
+            let path = frame_path(frame, args);
+            let d = decider.decide_on_path(detections, &camera, time_s, speed, path);
             stats.frames.stage.record(elapsed_us(started));
             command.status = CommandStatus::Valid;
             command.brake = d.brake;
@@ -694,6 +712,16 @@ fn process_frame(
     command
 }
 
+/// The ego's path from the frame's speed and yaw rate (straight where either is unknown, or
+/// with --straight-lane).
+fn frame_path(frame: &Frame, args: &Args) -> EgoPath {
+    if args.straight_lane {
+        EgoPath::STRAIGHT
+    } else {
+        EgoPath::from_motion(frame.ego_speed_mps, frame.ego_yaw_rate_rps)
+    }
+}
+
 /// The detection list of a processed frame: the boxes of `vehicles` (after NMS) when the
 /// command is valid, none when the frame was unusable; always the lane polygon.
 fn detections_of(
@@ -707,6 +735,7 @@ fn detections_of(
         detection_list(
             vehicles,
             &decider.lane,
+            &frame_path(frame, args),
             &frame_camera(frame, args),
             &decider.config.estimate,
         )
@@ -822,6 +851,7 @@ mod tests {
         frame.capture_ns = 5;
         frame.world_ns = seq * 33_333_333;
         frame.ego_speed_mps = f32::NAN;
+        frame.ego_yaw_rate_rps = f32::NAN;
         frame.camera = schemas::CameraIntrinsics::UNKNOWN;
         frame
     }
@@ -1137,5 +1167,17 @@ mod tests {
             "paper",
         ]);
         assert_eq!(check_args(&args).unwrap().1.mode, BrakeMode::Paper);
+        assert_eq!(
+            check_args(&args).unwrap().1.paper_reach_m,
+            DEFAULT_PAPER_REACH_M
+        );
+        let args = Args::parse_from(["brake-proc", "--paper-reach-m", "0"]);
+        assert_eq!(check_args(&args).unwrap().1.paper_reach_m, 0.0);
+        let args = Args::parse_from(["brake-proc", "--paper-reach-m=-1"]);
+        let err = check_args(&args).unwrap_err().to_string();
+        assert!(
+            err.contains("--paper-reach-m is -1, expected a finite number of 0 or more"),
+            "{err}"
+        );
     }
 }

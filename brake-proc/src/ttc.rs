@@ -77,6 +77,8 @@ pub struct Tracker {
     last_time: Option<f64>,
     /// Measurements since the track (re)started.
     track_frames: u32,
+    /// A coasted prediction closes in at most this fast (m/s); see [`Tracker::set_max_closing`].
+    max_closing_mps: f32,
 }
 
 const MAX_SAMPLES: usize = 64;
@@ -88,7 +90,20 @@ impl Tracker {
             samples: Vec::with_capacity(MAX_SAMPLES),
             last_time: None,
             track_frames: 0,
+            max_closing_mps: f32::INFINITY,
         }
+    }
+
+    /// Caps the closing speed of coasted predictions (the ego speed plus what a vehicle ahead
+    /// may back up; +inf = uncapped). A monocular distance that jumps between frames can fit a
+    /// closing speed three times the ego's; coasted on it, a car that left the lane 26 m ahead
+    /// was "reached" in 1.4 s and braked the ego to a stop (city night rain, seed 1).
+    pub fn set_max_closing(&mut self, max_closing_mps: f32) {
+        self.max_closing_mps = if max_closing_mps.is_nan() {
+            f32::INFINITY
+        } else {
+            max_closing_mps.max(0.0)
+        };
     }
 
     /// Least-squares line over the samples: (distance now at `t`, slope m/s).
@@ -118,9 +133,16 @@ impl Tracker {
             return TrackState::NONE;
         }
         match self.fit(time_s) {
-            Some((predicted, slope)) => {
+            Some((mut predicted, slope)) => {
+                let mut closing = -slope;
+                if closing > self.max_closing_mps {
+                    if let Some((at_last, _)) = self.samples.last().and_then(|s| self.fit(s.0)) {
+                        let since = (time_s - self.samples.last().map_or(time_s, |s| s.0)) as f32;
+                        closing = self.max_closing_mps;
+                        predicted = at_last - closing * since.max(0.0);
+                    }
+                }
                 let distance = predicted.max(0.0);
-                let closing = -slope;
                 TrackState {
                     distance_m: distance,
                     closing_mps: closing,
@@ -302,6 +324,36 @@ mod tests {
             gone.distance_m.is_nan() && gone.ttc_s.is_infinite(),
             "{gone:?}"
         );
+    }
+
+    #[test]
+    fn a_coasted_track_closes_no_faster_than_the_cap() {
+        let mut t = Tracker::new(TrackConfig::default());
+        t.set_max_closing(7.8);
+        // Jumpy estimates that fit a closing speed of 15 m/s.
+        for k in 0..6 {
+            let time = 0.1 * f64::from(k);
+            t.update(time, Some(26.0 - 15.0 * time as f32));
+        }
+        let last = 26.0 - 15.0 * 0.5;
+        let coast = t.update(0.9, None);
+        assert!((coast.closing_mps - 7.8).abs() < 1e-4, "{coast:?}");
+        assert!(
+            (coast.distance_m - (last - 7.8 * 0.4)).abs() < 0.3,
+            "{coast:?}"
+        );
+        // Uncapped (no ego speed), the prediction keeps the fitted 15 m/s.
+        let mut u = Tracker::new(TrackConfig::default());
+        u.set_max_closing(f32::NAN);
+        for k in 0..6 {
+            let time = 0.1 * f64::from(k);
+            u.update(time, Some(26.0 - 15.0 * time as f32));
+        }
+        let coast = u.update(0.9, None);
+        assert!((coast.closing_mps - 15.0).abs() < 0.1, "{coast:?}");
+        // Measurements are never capped.
+        let seen = t.update(1.0, Some(10.0));
+        assert!(seen.distance_m < last - 7.8 * 0.5, "{seen:?}");
     }
 
     #[test]

@@ -84,6 +84,7 @@ fn brake_proc_publishes_the_boxes_of_each_frame() {
             capture_ns: now,
             world_ns: now,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         };
         frames

@@ -173,8 +173,8 @@ pub fn table_iv(results: &[SessionResult]) -> String {
 
 fn details(rows: &[&SessionResult]) -> String {
     let mut md = String::from(
-        "| session | world s | distance m | mean speed m/s | mean \\|offset\\| m | p95 \\|offset\\| m | collisions | interventions at corners | brake events needed / false | frame→key p50 / p99 ms | wall s |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+        "| session | world s | distance m | mean speed m/s | mean \\|offset\\| m | p95 \\|offset\\| m | collisions | interventions at corners | brake events needed / false | braking s | frame→key p50 / p99 ms | wall s |\n\
+         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
     );
     for r in rows {
         let corners = r
@@ -182,7 +182,7 @@ fn details(rows: &[&SessionResult]) -> String {
             .map_or("–".to_string(), |n| format!("{n} of {}", r.interventions));
         let _ = writeln!(
             md,
-            "| {} | {:.0} | {:.0} | {:.1} | {:.3} | {:.3} | {} | {corners} | {} / {} | {:.1} / {:.1} | {:.0} |",
+            "| {} | {:.0} | {:.0} | {:.1} | {:.3} | {:.3} | {} | {corners} | {} / {} | {:.1} | {:.1} / {:.1} | {:.0} |",
             r.session,
             r.world_seconds,
             r.distance_m,
@@ -192,6 +192,7 @@ fn details(rows: &[&SessionResult]) -> String {
             r.collisions,
             r.brake_events_needed,
             r.brake_events_false,
+            r.braking_s,
             r.frame_to_key_p50_us / 1000.0,
             r.frame_to_key_p99_us / 1000.0,
             r.wall_seconds
@@ -207,13 +208,13 @@ pub fn braking_table(results: &[SessionResult]) -> String {
         return String::new();
     }
     let mut md = String::from(
-        "| scene | scenario | brake mode | collisions | interventions | brake events needed / false | mean speed m/s |\n\
-         |---|---|---|---:|---:|---:|---:|\n",
+        "| scene | scenario | brake mode | collisions | interventions | brake events needed / false | braking s | mean speed m/s |\n\
+         |---|---|---|---:|---:|---:|---:|---:|\n",
     );
     for r in &rows {
         let _ = writeln!(
             md,
-            "| {} | {} | {} | {} | {} | {} / {} | {:.1} |",
+            "| {} | {} | {} | {} | {} | {} / {} | {:.1} | {:.1} |",
             r.scene,
             r.scenario,
             r.brake_mode,
@@ -221,6 +222,7 @@ pub fn braking_table(results: &[SessionResult]) -> String {
             r.interventions,
             r.brake_events_needed,
             r.brake_events_false,
+            r.braking_s,
             r.mean_speed_mps
         );
     }
@@ -230,12 +232,12 @@ pub fn braking_table(results: &[SessionResult]) -> String {
 /// One CSV row per session (header first).
 pub fn csv(results: &[SessionResult]) -> String {
     let mut out = String::from(
-        "session,kind,scene,scenario,model,brake_mode,seed,target_speed_mps,world_seconds,interventions,autonomy_pct,collisions,brake_events_needed,brake_events_false,mean_abs_offset_m,p95_abs_offset_m,mean_speed_mps,distance_m,lockstep_timeouts,interventions_at_corners,frame_to_key_p50_us,frame_to_key_p99_us,wall_seconds\n",
+        "session,kind,scene,scenario,model,brake_mode,seed,target_speed_mps,world_seconds,interventions,autonomy_pct,collisions,brake_events_needed,brake_events_false,braking_s,mean_abs_offset_m,p95_abs_offset_m,mean_speed_mps,distance_m,lockstep_timeouts,interventions_at_corners,frame_to_key_p50_us,frame_to_key_p99_us,wall_seconds\n",
     );
     for r in results {
         let _ = writeln!(
             out,
-            "{},{},{},{},{},{},{},{},{:.3},{},{:.3},{},{},{},{:.4},{:.4},{:.3},{:.1},{},{},{:.0},{:.0},{:.1}",
+            "{},{},{},{},{},{},{},{},{:.3},{},{:.3},{},{},{},{:.2},{:.4},{:.4},{:.3},{:.1},{},{},{:.0},{:.0},{:.1}",
             r.session,
             r.kind,
             r.scene,
@@ -250,6 +252,7 @@ pub fn csv(results: &[SessionResult]) -> String {
             r.collisions,
             r.brake_events_needed,
             r.brake_events_false,
+            r.braking_s,
             r.mean_abs_offset_m,
             r.p95_abs_offset_m,
             r.mean_speed_mps,

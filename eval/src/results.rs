@@ -49,6 +49,9 @@ pub struct SessionResult {
     pub collisions: u64,
     pub brake_events_needed: u64,
     pub brake_events_false: u64,
+    /// World seconds with the brake on (space duty above 5%), needed or not: the count of
+    /// events alone rewards one long stop over a few short dabs.
+    pub braking_s: f64,
     pub mean_abs_offset_m: f64,
     pub p95_abs_offset_m: f64,
     pub mean_speed_mps: f64,
@@ -110,6 +113,7 @@ pub(crate) fn sample(scene: &str, model: &str, interventions: u64, autonomy: f64
         collisions: 0,
         brake_events_needed: 0,
         brake_events_false: 0,
+        braking_s: 0.0,
         mean_abs_offset_m: 0.1,
         p95_abs_offset_m: 0.2,
         mean_speed_mps: 12.0,
@@ -158,6 +162,7 @@ pub fn read_session(
         collisions: n("collisions")? as u64,
         brake_events_needed: n("brake_events_needed")? as u64,
         brake_events_false: n("brake_events_false")? as u64,
+        braking_s: n("braking_s")?,
         mean_abs_offset_m: n("mean_abs_lateral_offset_m")?,
         p95_abs_offset_m: n("p95_abs_lateral_offset_m")?,
         mean_speed_mps: n("mean_speed_mps")?,
@@ -314,7 +319,7 @@ mod tests {
 
     const FS: &str = r#"{"frames_published": 10, "source_summary": {"world_seconds": 60.0,
         "interventions": 1, "autonomy_pct": 90.0, "collisions": 0, "brake_events_needed": 2,
-        "brake_events_false": 1, "mean_abs_lateral_offset_m": 0.1, "p95_abs_lateral_offset_m": 0.3,
+        "brake_events_false": 1, "braking_s": 2.5, "mean_abs_lateral_offset_m": 0.1, "p95_abs_lateral_offset_m": 0.3,
         "mean_speed_mps": 6.1, "distance_m": 360.0, "lockstep_timeouts": 0}}"#;
     const ACT: &str =
         r#"{"latency_capture_to_key_us": {"count": 5, "p50": 4000, "p99": 9000, "max": 9500}}"#;
@@ -328,6 +333,7 @@ mod tests {
         assert_eq!(r.interventions, 1);
         assert_eq!(r.autonomy_pct, 90.0);
         assert_eq!(r.brake_events_needed, 2);
+        assert_eq!(r.braking_s, 2.5);
         assert_eq!(r.frame_to_key_p99_us, 9000.0);
         assert_eq!(r.model, "pilotnet_modified");
         assert_eq!(r.session, "pilotnet_modified-city-day-sunny-geometric");

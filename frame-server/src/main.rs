@@ -353,6 +353,7 @@ fn run(cli: &Cli) -> Result<()> {
             capture_ns,
             world_ns: info.world_ns.unwrap_or(capture_ns),
             ego_speed_mps: info.ego_speed_mps,
+            ego_yaw_rate_rps: info.ego_yaw_rate_rps,
             camera: info.camera,
         };
         let moving = source.moving();

@@ -67,6 +67,7 @@ impl Source for Screen {
         Ok(Some(FrameInfo {
             world_ns: None,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         }))
     }

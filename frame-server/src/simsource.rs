@@ -486,6 +486,7 @@ impl Source for SimSource {
         Ok(Some(FrameInfo {
             world_ns: Some((self.world.time_s() * 1e9) as u64),
             ego_speed_mps: gt.speed_mps,
+            ego_yaw_rate_rps: gt.yaw_rate_rps,
             camera: CameraIntrinsics {
                 known: 1,
                 fx: i.fx,

@@ -56,6 +56,8 @@ pub struct FrameInfo {
     pub world_ns: Option<u64>,
     /// Ego speed in m/s, NaN when unknown.
     pub ego_speed_mps: f32,
+    /// Ego yaw rate in rad/s (positive turning right), NaN when unknown.
+    pub ego_yaw_rate_rps: f32,
     pub camera: CameraIntrinsics,
 }
 
@@ -64,6 +66,7 @@ impl Default for FrameInfo {
         Self {
             world_ns: None,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         }
     }

@@ -99,6 +99,10 @@ pub struct Frame {
     pub world_ns: u64,
     /// Ego speed in m/s where the source knows it (the simulator), NaN otherwise.
     pub ego_speed_mps: f32,
+    /// Ego yaw rate in rad/s, positive turning right (clockwise seen from above), where the
+    /// source knows it (the simulator; a car's gyro), NaN otherwise. brake-proc bends the ego
+    /// lane along the path it implies (curvature = yaw rate / speed).
+    pub ego_yaw_rate_rps: f32,
     pub camera: CameraIntrinsics,
     /// `width * height * bytes_per_pixel` bytes are valid; the rest is unspecified.
     pub pixels: [u8; MAX_FRAME_BYTES],
@@ -162,6 +166,7 @@ pub struct FrameHeader {
     pub capture_ns: u64,
     pub world_ns: u64,
     pub ego_speed_mps: f32,
+    pub ego_yaw_rate_rps: f32,
     pub camera: CameraIntrinsics,
 }
 

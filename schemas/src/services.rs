@@ -333,6 +333,7 @@ impl Outbox<Frame> {
             std::ptr::addr_of_mut!((*frame).capture_ns).write(header.capture_ns);
             std::ptr::addr_of_mut!((*frame).world_ns).write(header.world_ns);
             std::ptr::addr_of_mut!((*frame).ego_speed_mps).write(header.ego_speed_mps);
+            std::ptr::addr_of_mut!((*frame).ego_yaw_rate_rps).write(header.ego_yaw_rate_rps);
             std::ptr::addr_of_mut!((*frame).camera).write(header.camera);
             let pixels = std::ptr::addr_of_mut!((*frame).pixels) as *mut u8;
             fill(std::slice::from_raw_parts_mut(pixels, len));
@@ -706,6 +707,7 @@ mod tests {
             capture_ns: 42,
             world_ns: 42,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         };
         for seq in 0..3u64 {

@@ -124,6 +124,12 @@ impl Ego {
         -self.wheel * max_wheel_angle(self.v)
     }
 
+    /// Yaw rate (rad/s, positive turning left) of the kinematic bicycle at the current speed
+    /// and road-wheel angle.
+    pub fn yaw_rate(&self) -> f64 {
+        self.v / WHEELBASE_M * self.wheel_angle().tan()
+    }
+
     /// Integrates the kinematic bicycle over `dt` on a road of curvature `k` at the ego's `s`.
     pub fn integrate(&mut self, k: f64, dt: f64) {
         // Longitudinal: throttle with a limiter, brake, handbrake, rolling drag; S reverses once stopped.

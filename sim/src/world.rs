@@ -85,6 +85,8 @@ pub struct GroundTruth {
     /// Mean road curvature over the next 20 m, positive = bending right.
     pub curvature_1pm: f32,
     pub speed_mps: f32,
+    /// Ego yaw rate, rad/s, positive turning right (what a car's gyro reports).
+    pub yaw_rate_rps: f32,
     /// The clean expert's steering for this state, in [-1, 1].
     pub expert_steering: f32,
     /// The steering wheel as applied, in [-1, 1] (-1 full left).
@@ -477,6 +479,7 @@ impl World {
             heading_error_rad: -self.ego.psi as f32,
             curvature_1pm: -(k / 5.0) as f32,
             speed_mps: self.ego.v as f32,
+            yaw_rate_rps: -self.ego.yaw_rate() as f32,
             expert_steering: expert as f32,
             steering: self.ego.wheel as f32,
             throttle: self.ego.throttle as f32,
@@ -653,6 +656,40 @@ mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn the_yaw_rate_follows_the_road_in_corners() {
+        // The expert drives the city; in its corners the yaw rate / speed is the curvature of
+        // the road under the car, with curvature_1pm's sign (positive = right).
+        let cond: Condition = "city-day-sunny".parse().expect("condition");
+        let mut w = World::new(WorldConfig::new(4, cond)).expect("world");
+        let dt = 1.0 / 30.0;
+        let (mut corners, mut same_sign, mut errors) = (0, 0, Vec::new());
+        for _ in 0..(120.0 / dt) as usize {
+            let inp = w.expert_input();
+            w.step(&inp, dt);
+            let gt = w.ground_truth();
+            assert!(gt.yaw_rate_rps.is_finite());
+            let here = -w.road.curvature_at(w.ego.s) as f32;
+            if here.abs() > 0.03 && gt.speed_mps > 3.0 {
+                corners += 1;
+                let k = gt.yaw_rate_rps / gt.speed_mps;
+                same_sign += usize::from(k.signum() == here.signum());
+                errors.push((k - here).abs() / here.abs());
+            }
+        }
+        assert!(corners > 30, "only {corners} corner ticks");
+        assert!(
+            same_sign * 10 >= corners * 9,
+            "{same_sign} of {corners} with the road's sign"
+        );
+        errors.sort_by(f32::total_cmp);
+        let median = errors[errors.len() / 2];
+        assert!(
+            median < 0.25,
+            "median relative |yaw / v - curvature| {median}"
+        );
     }
 
     #[test]

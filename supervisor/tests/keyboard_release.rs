@@ -59,6 +59,7 @@ impl Feed {
             capture_ns: now,
             world_ns: now,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: schemas::CameraIntrinsics::UNKNOWN,
         };
         self.frames

@@ -376,6 +376,7 @@ pub fn warm_up_models(obs: &mut Observer, timeout: Duration) -> Duration {
         capture_ns: 0,
         world_ns: 0,
         ego_speed_mps: f32::NAN,
+        ego_yaw_rate_rps: f32::NAN,
         camera: schemas::CameraIntrinsics::UNKNOWN,
     };
     let steer0 = obs.steer.len();

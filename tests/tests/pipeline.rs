@@ -540,6 +540,7 @@ fn actuator_releases_every_key_on_panic_and_bad_input() {
         capture_ns: 0,
         world_ns: 0,
         ego_speed_mps: f32::NAN,
+        ego_yaw_rate_rps: f32::NAN,
         camera: schemas::CameraIntrinsics::UNKNOWN,
     };
     let mut seq = 0;

@@ -9,6 +9,7 @@ last.pt / best.pt (checkpoints), log.csv (one row per epoch), curves.png, metric
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import sys
@@ -19,8 +20,9 @@ import torch
 import torch.nn.functional as F
 
 from . import data as D
-from .errors import DualdriveError
+from .errors import CheckpointError, DualdriveError
 from .models import STEERING_MODELS, build_steering_model, count_parameters
+from .reparam import BatchNormTrainer
 from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
                         plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
 
@@ -65,7 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int, default=None,
                    help="use at most this many frames (whole drives, all conditions)")
     p.add_argument("--max-steps-per-epoch", type=int, default=None,
-                   help="cap the steps per epoch (smoke tests)")
+                   help="cap the steps per epoch (smoke tests, or more validation points and "
+                        "best.pt candidates on a large training set: each epoch is a fresh "
+                        "random subset)")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
@@ -91,6 +95,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, default=0.0,
                    help="keep an exponential moving average of the weights with this decay per "
                         "step (e.g. 0.999; 0 = off); validation, best.pt and the export use it")
+    p.add_argument("--train-batchnorm", action="store_true",
+                   help="train with a BatchNorm after every convolution that feeds a ReLU: BN "
+                        "conditions the optimisation of the small network, whose architecture "
+                        "has no BN. It is folded into the preceding convolution at every "
+                        "checkpoint, so validation, best.pt and the export are the plain "
+                        "architecture (same parameters, nothing changes at run time); last.pt "
+                        "keeps the BN network for --resume. With --init, each BN starts from "
+                        "the statistics of a few training batches (the same function). With "
+                        "--ema-decay, the average's BN statistics are recomputed before each "
+                        "validation")
     p.add_argument("--export-dir", type=Path, default=None,
                    help="after training, export <model>.onnx + fixtures into this directory "
                         "(e.g. models)")
@@ -228,6 +242,58 @@ def oversample_turns(train_idx: np.ndarray, labels: torch.Tensor, repeat: int,
     return np.concatenate([train_idx, extra])
 
 
+#: Training batches for the BN calibration from --init and the EMA's BN statistics.
+BN_STAT_BATCHES = 5
+
+
+def _train_inputs(ds, tr_epoch: np.ndarray, n_batches: int, args,
+                  gen: torch.Generator):
+    """``n_batches`` random augmented training batches as network inputs (as in training)."""
+    for _ in range(n_batches):
+        idx = torch.from_numpy(tr_epoch)[torch.randint(len(tr_epoch), (args.batch_size,),
+                                                       generator=gen)]
+        x01 = ds.images[idx].float().div_(255.0)
+        x01, _ = D.augment_steering(x01, ds.steering[idx], p=args.aug_prob, generator=gen)
+        yield ((x01 - D.STEERING_MEAN) / D.STEERING_STD).contiguous(
+            memory_format=torch.channels_last)
+
+
+def _batchnorm_model(plain: torch.nn.Module, args, ds, tr_epoch: np.ndarray) -> BatchNormTrainer:
+    """The --train-batchnorm training network around ``plain``; from --init weights its BNs are
+    calibrated on a few training batches so that it starts as the same function."""
+    try:
+        model = BatchNormTrainer(plain).to(memory_format=torch.channels_last)
+    except ValueError as e:
+        raise DualdriveError(f"--train-batchnorm: not supported for --model {args.model} "
+                             f"({e})") from None
+    log.info("--train-batchnorm: %d BatchNorm2d layers while training (%d parameters), folded "
+             "into the convolutions at every checkpoint (%d parameters)", len(model.bn),
+             count_parameters(model), count_parameters(plain))
+    if args.init is not None and not args.resume:
+        gen = torch.Generator().manual_seed(args.seed * 1000 + 999)
+        xs = list(_train_inputs(ds, tr_epoch, BN_STAT_BATCHES, args, gen))
+        n = model.calibrate(xs)
+        with torch.no_grad():
+            ref = plain.eval()(xs[0]).view(-1)
+            probe = copy.deepcopy(model)
+            d_eval = float((probe.eval()(xs[0]).view(-1) - ref).abs().max())
+            d_train = float((probe.train()(xs[0]).view(-1) - ref).abs().max())
+            d_fold = float((model.fold()(xs[0]).view(-1) - ref).abs().max())
+        log.info("--train-batchnorm: BNs calibrated on %d training samples; max |output - "
+                 "plain| on a batch: eval %.2e, train mode %.2e, folded %.2e (label std %.3f)",
+                 n, d_eval, d_train, d_fold, float(ds.steering[tr_epoch].std()))
+    return model
+
+
+def _check_resume_batchnorm(path: Path, args) -> None:
+    ck = load_checkpoint(path, kind="steering", model_name=args.model)
+    had = bool(ck.get("train_batchnorm", False))
+    if had != bool(args.train_batchnorm):
+        raise CheckpointError(
+            f"{path}: the run was trained {'with' if had else 'without'} --train-batchnorm; "
+            f"resume it {'with' if had else 'without'} the flag")
+
+
 def train(args: argparse.Namespace) -> dict:
     out: Path = args.out or Path("runs") / args.model
     start_run(args, out, log)
@@ -261,12 +327,14 @@ def train(args: argparse.Namespace) -> dict:
     tr_epoch = oversample_conditions(tr_epoch, ds.conditions, args.oversample_condition)
     model = build_steering_model(args.model).to(memory_format=torch.channels_last)
     log.info("%s: %d parameters", args.model, count_parameters(model))
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
-    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if args.init is not None and not args.resume:
         load_steering_weights(model, args.init, args.model)
         log.info("--init: weights from %s", args.init)
+    if args.train_batchnorm:
+        model = _batchnorm_model(model, args, ds, tr_epoch)
+    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
+    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     teacher = load_teacher(args.teacher) if args.teacher is not None else None
     if teacher is not None and not 0.0 <= args.distill_weight <= 1.0:
         raise DualdriveError(f"--distill-weight: expected a value in [0, 1], found "
@@ -275,6 +343,7 @@ def train(args: argparse.Namespace) -> dict:
         raise DualdriveError(f"--ema-decay: expected a value in [0, 1), found {args.ema_decay}")
     ema = WeightAverage(model, args.ema_decay) if args.ema_decay > 0 else None
     if args.resume:
+        _check_resume_batchnorm(out / "last.pt", args)
         ck, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
             out / "last.pt", model, opt, kind="steering", model_name=args.model)
         torch.set_rng_state(ck["torch_rng"])
@@ -326,6 +395,13 @@ def train(args: argparse.Namespace) -> dict:
                 break
         train_loss = tot / max(1, n)
         scored = ema.model if ema is not None else model
+        if args.train_batchnorm:
+            if ema is not None:
+                # the average's weights are not the live ones its running statistics follow
+                scored.recompute_statistics(_train_inputs(
+                    ds, tr_epoch, BN_STAT_BATCHES, args,
+                    torch.Generator().manual_seed(args.seed * 1000 + 500 + epoch)))
+            scored = scored.fold().to(memory_format=torch.channels_last)
         if len(va):
             pv = predict(scored, ds.images, va)
             val_mse = float(((pv - y_all[va]) ** 2).mean())
@@ -344,6 +420,7 @@ def train(args: argparse.Namespace) -> dict:
                                      best_extra={"val_mse": val_mse, "val_mae": val_mae,
                                                  "selected_by": args.select_by},
                                      last_extra={"torch_rng": torch.get_rng_state(),
+                                                 "train_batchnorm": args.train_batchnorm,
                                                  **({"ema": ema.model.state_dict()}
                                                     if ema is not None else {})},
                                      scored_model=scored)
@@ -355,6 +432,8 @@ def train(args: argparse.Namespace) -> dict:
     log.info("training stopped: %s", stopped)
 
     best_path = out / "best.pt"
+    if args.train_batchnorm:  # best.pt is the folded (plain) network
+        model = (ema.model if ema is not None else model).fold()
     if best_path.is_file():
         model.load_state_dict(load_checkpoint(best_path, kind="steering",
                                               model_name=args.model)["model"])

@@ -48,6 +48,7 @@ fn main() -> Result<()> {
             capture_ns: now,
             world_ns: now,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         };
         frames.publish(&header, |px| {

@@ -166,6 +166,7 @@ fn run_viewer_with_stack(
             capture_ns: now,
             world_ns: now,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: CameraIntrinsics::UNKNOWN,
         };
         frames

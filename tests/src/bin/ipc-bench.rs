@@ -507,6 +507,7 @@ fn hop_iox(cli: &Cli, scratch: &Scratch, hop: &Hop) -> Result<Stats> {
             capture_ns: 0,
             world_ns: 0,
             ego_speed_mps: f32::NAN,
+            ego_yaw_rate_rps: f32::NAN,
             camera: schemas::CameraIntrinsics::UNKNOWN,
         };
         // Loan, fill in place, then stamp: the hop starts when the frame is ready.
