@@ -164,7 +164,7 @@ impl LaneRegion {
     }
 
     /// Left and right x of the lane at row `y` (extrapolated outside top..bottom).
-    fn edges_at(&self, y: f32) -> (f32, f32) {
+    pub fn edges_at(&self, y: f32) -> (f32, f32) {
         let t = (y - self.top_y) / (self.bottom_y - self.top_y);
         let left = self.top_left_x + t * (self.bottom_left_x - self.top_left_x);
         let right = self.top_right_x + t * (self.bottom_right_x - self.top_right_x);

@@ -741,7 +741,11 @@ fn detections_of(
         )
     } else {
         DetectionList {
-            lane_polygon: lane_polygon(&decider.lane),
+            lane_polygon: lane_polygon(
+                &decider.lane,
+                &frame_path(frame, args),
+                &frame_camera(frame, args),
+            ),
             ..DetectionList::default()
         }
     };
@@ -1020,13 +1024,18 @@ mod tests {
         }
         assert_eq!((b.class, b.in_lane), (1, 1));
         assert!(b.score > 0.99 && b.distance_m.is_finite(), "{b:?}");
-        assert_eq!(list.lane_polygon, lane_polygon(&LaneRegion::default()));
+        let straight = lane_polygon(
+            &LaneRegion::default(),
+            &EgoPath::STRAIGHT,
+            &frame_camera(&frame, &args),
+        );
+        assert_eq!(list.lane_polygon, straight);
         // An unusable frame: no boxes, the lane still there.
         let mut bad = cmd;
         bad.status = CommandStatus::Invalid;
         let list = detections_of(&frame, &bad, &detections, &decider, &args);
         assert_eq!(list.count, 0);
-        assert_eq!(list.lane_polygon, lane_polygon(&LaneRegion::default()));
+        assert_eq!(list.lane_polygon, straight);
     }
 
     #[test]

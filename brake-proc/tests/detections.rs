@@ -121,10 +121,15 @@ fn brake_proc_publishes_the_boxes_of_each_frame() {
         assert_eq!((b.class, b.in_lane), (1, 1));
         assert!(b.score > 0.99);
     }
-    // The default lane: bottom left, top left, top right, bottom right.
-    assert_eq!(
-        list.lane_polygon,
-        [[0.1, 1.0], [0.45, 0.45], [0.55, 0.45], [0.9, 1.0]]
-    );
+    // The default lane, straight (these frames carry no yaw rate): up the left edge from
+    // the bottom left corner, down the right edge to the bottom right corner.
+    let want = schemas::trapezoid_outline([0.1, 1.0], [0.45, 0.45], [0.55, 0.45], [0.9, 1.0]);
+    for (got, want) in list.lane_polygon.iter().zip(want) {
+        assert!(
+            (got[0] - want[0]).abs() < 1e-5 && (got[1] - want[1]).abs() < 1e-5,
+            "{:?}",
+            list.lane_polygon
+        );
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

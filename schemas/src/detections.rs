@@ -9,6 +9,11 @@ use crate::SCHEMA_VERSION;
 /// At most this many boxes per frame (after NMS); more are dropped, lowest score first.
 pub const MAX_DETECTIONS: usize = 32;
 
+/// Points of the ego-lane outline: [`LANE_EDGE_POINTS`] down each edge.
+pub const LANE_OUTLINE_POINTS: usize = 2 * LANE_EDGE_POINTS;
+/// Rows sampled along each edge of the ego-lane outline (enough to draw a bent lane smoothly).
+pub const LANE_EDGE_POINTS: usize = 8;
+
 /// One detected vehicle, in normalised image coordinates (0..1, origin top left).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Default, ZeroCopySend)]
@@ -35,9 +40,11 @@ pub struct DetectionList {
     pub frame_seq: u64,
     pub frame_capture_ns: u64,
     pub publish_ns: u64,
-    /// Ego-lane region as a polygon in normalised image coordinates (bottom left, top left,
-    /// top right, bottom right), so a viewer can draw exactly what brake-proc used.
-    pub lane_polygon: [[f32; 2]; 4],
+    /// Ego-lane region as a closed polygon in normalised image coordinates: the left edge from
+    /// the bottom row up, then the right edge from the top row down, so a viewer can draw exactly
+    /// what brake-proc tested (bent along the ego's path in a curve; straight ahead, the points
+    /// of each edge lie on one line). All zero = not set.
+    pub lane_polygon: [[f32; 2]; LANE_OUTLINE_POINTS],
     pub boxes: [DetectedBox; MAX_DETECTIONS],
 }
 
@@ -49,15 +56,56 @@ impl Default for DetectionList {
             frame_seq: 0,
             frame_capture_ns: 0,
             publish_ns: 0,
-            lane_polygon: [[0.0; 2]; 4],
+            lane_polygon: [[0.0; 2]; LANE_OUTLINE_POINTS],
             boxes: [DetectedBox::default(); MAX_DETECTIONS],
         }
     }
+}
+
+/// A straight trapezoid in the layout of [`DetectionList::lane_polygon`], from its corners: each
+/// edge sampled at [`LANE_EDGE_POINTS`] evenly spaced points (for sources and tests that have no
+/// ego path to bend it along).
+pub fn trapezoid_outline(
+    bottom_left: [f32; 2],
+    top_left: [f32; 2],
+    top_right: [f32; 2],
+    bottom_right: [f32; 2],
+) -> [[f32; 2]; LANE_OUTLINE_POINTS] {
+    let lerp =
+        |a: [f32; 2], b: [f32; 2], t: f32| [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t];
+    let mut outline = [[0.0; 2]; LANE_OUTLINE_POINTS];
+    for i in 0..LANE_EDGE_POINTS {
+        let t = i as f32 / (LANE_EDGE_POINTS - 1) as f32;
+        outline[i] = lerp(bottom_left, top_left, t);
+        outline[LANE_OUTLINE_POINTS - 1 - i] = lerp(bottom_right, top_right, t);
+    }
+    outline
 }
 
 impl DetectionList {
     /// The valid boxes (`count` clamped to the capacity).
     pub fn boxes(&self) -> &[DetectedBox] {
         &self.boxes[..(self.count as usize).min(MAX_DETECTIONS)]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_trapezoid_outline_runs_up_the_left_edge_and_down_the_right() {
+        let o = trapezoid_outline([0.1, 1.0], [0.45, 0.45], [0.55, 0.45], [0.9, 1.0]);
+        assert_eq!(o[0], [0.1, 1.0]);
+        assert_eq!(o[LANE_EDGE_POINTS - 1], [0.45, 0.45]);
+        assert_eq!(o[LANE_EDGE_POINTS], [0.55, 0.45]);
+        assert_eq!(o[LANE_OUTLINE_POINTS - 1], [0.9, 1.0]);
+        // The rows in between lie on the edges, climbing.
+        for w in o[..LANE_EDGE_POINTS].windows(2) {
+            assert!(w[1][1] < w[0][1] && w[1][0] > w[0][0], "{o:?}");
+        }
+        let mid = o[3];
+        let t = (1.0 - mid[1]) / 0.55;
+        assert!((mid[0] - (0.1 + 0.35 * t)).abs() < 1e-6, "{o:?}");
     }
 }

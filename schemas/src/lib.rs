@@ -19,7 +19,7 @@ pub use messages::*;
 pub use services::*;
 
 /// Bumped whenever the layout of any message changes; receivers drop messages of another version.
-pub const SCHEMA_VERSION: u32 = 1;
+pub const SCHEMA_VERSION: u32 = 2;
 
 /// Monotonic clock (CLOCK_MONOTONIC) in nanoseconds: the one clock every process stamps with, so
 /// latencies across processes are differences of the same clock.

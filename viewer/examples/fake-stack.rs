@@ -88,7 +88,12 @@ fn main() -> Result<()> {
             frame_seq: seq,
             frame_capture_ns: now,
             publish_ns: schemas::monotonic_ns() + 12_000_000,
-            lane_polygon: [[0.1, 1.0], [0.45, 0.45], [0.55, 0.45], [0.9, 1.0]],
+            lane_polygon: schemas::trapezoid_outline(
+                [0.1, 1.0],
+                [0.45, 0.45],
+                [0.55, 0.45],
+                [0.9, 1.0],
+            ),
             ..DetectionList::default()
         };
         list.boxes[0] = DetectedBox {

@@ -359,12 +359,12 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
     if let Some(l) = lane {
         let corners = match &view.detections {
             Some(d) if polygon_is_set(&d.lane_polygon) => d.lane_polygon,
-            _ => [
+            _ => schemas::trapezoid_outline(
                 [l.bottom_left_x, l.bottom_y],
                 [l.top_left_x, l.top_y],
                 [l.top_right_x, l.top_y],
                 [l.bottom_right_x, l.bottom_y],
-            ],
+            ),
         };
         let p: Vec<(f32, f32)> = corners
             .iter()
@@ -530,7 +530,7 @@ pub fn render(view: &View, scale: usize, lane: Option<&Lane>) -> Canvas {
 }
 
 /// Whether a lane polygon carries a region (an all-zero one is "none").
-fn polygon_is_set(p: &[[f32; 2]; 4]) -> bool {
+fn polygon_is_set(p: &[[f32; 2]]) -> bool {
     p.iter().flatten().any(|v| *v != 0.0) && p.iter().flatten().all(|v| v.is_finite())
 }
 
@@ -648,7 +648,8 @@ mod tests {
             distance_m: f32::NAN,
         };
         // A lane polygon other than the configured one: the list's wins.
-        list.lane_polygon = [[0.2, 1.0], [0.48, 0.4], [0.52, 0.4], [0.8, 1.0]];
+        list.lane_polygon =
+            schemas::trapezoid_outline([0.2, 1.0], [0.48, 0.4], [0.52, 0.4], [0.8, 1.0]);
         let view = View {
             frame: Some(frame(160, 120, 100)),
             detections: Some(list),

@@ -41,12 +41,12 @@ fn published_detections() -> DetectionList {
         distance_m: f32::NAN,
     };
     let l = Lane::default();
-    list.lane_polygon = [
+    list.lane_polygon = schemas::trapezoid_outline(
         [l.bottom_left_x, l.bottom_y],
         [l.top_left_x, l.top_y],
         [l.top_right_x, l.top_y],
         [l.bottom_right_x, l.bottom_y],
-    ];
+    );
     list
 }
 
