@@ -192,13 +192,16 @@ mod tests {
             det(0.6, 0.0, 0.6, 0.2, 0.8),  // next lane
             det(0.9, 0.4, 0.55, 0.6, 0.7), // ahead, in lane
         ];
-        let list = detection_list(
-            &v,
-            &lane,
-            &EgoPath::STRAIGHT,
-            &cam,
-            &EstimateConfig::default(),
-        );
+        let straight = |v: &[Detection]| {
+            detection_list(
+                v,
+                &lane,
+                &EgoPath::STRAIGHT,
+                &cam,
+                &EstimateConfig::default(),
+            )
+        };
+        let list = straight(&v);
         assert_eq!(list.count, 2);
         let b = list.boxes();
         assert_eq!((b[0].score, b[0].in_lane), (0.9, 1));
@@ -220,13 +223,7 @@ mod tests {
         v = (0..40)
             .map(|i| det(i as f32 / 40.0, 0.1, 0.5, 0.2, 0.6))
             .collect();
-        let list = detection_list(
-            &v,
-            &lane,
-            &EgoPath::STRAIGHT,
-            &cam,
-            &EstimateConfig::default(),
-        );
+        let list = straight(&v);
         assert_eq!(list.count as usize, MAX_DETECTIONS);
         assert_eq!(list.boxes()[0].score, 39.0 / 40.0);
     }
