@@ -235,8 +235,9 @@ fn parameter_count(path: &Path) -> Result<(u64, usize)> {
     Ok((params, constants))
 }
 
-/// Loads the model as its process does: steering models with steer-proc's default plan (plain),
-/// the detector with brake-proc's (plain) and brake-proc's
+/// Loads the model as its process does: with steer-proc's and brake-proc's default plan
+/// (`--plan by-cpu`: plain with our kernels on AVX-512, else the faster of plain and nhwc), the
+/// detector with brake-proc's
 /// output expectations (anchor count from the metadata).
 fn load(spec: &Spec) -> Result<Model> {
     load_with(spec, Rewrites::Apply)
@@ -246,7 +247,9 @@ fn load(spec: &Spec) -> Result<Model> {
 fn load_with(spec: &Spec, rewrites: Rewrites) -> Result<Model> {
     match spec.kind {
         Kind::Steering => ModelFile::read(&spec.path)
-            .and_then(|f| f.into_model_with(&Expect::steering(), Optimisation::Plain, rewrites))
+            .and_then(|f| {
+                f.into_model_with(&Expect::steering(), Optimisation::for_this_cpu(), rewrites)
+            })
             .with_context(|| format!("cannot load {}", spec.path.display())),
         Kind::Detector => {
             let file = ModelFile::read(&spec.path)
@@ -270,7 +273,7 @@ fn load_with(spec: &Spec, rewrites: Rewrites) -> Result<Model> {
                     },
                 ],
             };
-            file.into_model_with(&expect, Optimisation::Plain, rewrites)
+            file.into_model_with(&expect, Optimisation::for_this_cpu(), rewrites)
                 .with_context(|| format!("cannot load {}", spec.path.display()))
         }
     }

@@ -362,9 +362,25 @@ fn plain_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
 
 /// The plain plan with our kernels substituted (what `inference::Model` runs on AVX-512).
 fn kernels_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
-    let (model, done) = inference::kernels::substitute(typed)?;
+    selected_kernels_plan(typed, inference::kernels::Selection::All)
+}
+
+/// The plain plan with the kernels `selection` names substituted.
+fn selected_kernels_plan(
+    typed: &TypedModel,
+    selection: inference::kernels::Selection,
+) -> Result<TypedSimpleState> {
+    let (model, done) = inference::kernels::substitute(typed, selection)?;
     anyhow::ensure!(!done.is_empty(), "no convolution our kernels compute");
     model.into_optimized()?.into_runnable()?.spawn()
+}
+
+/// The plain plan of the ONNX graph rewrites ([`inference::rewrite`]) alone.
+fn onnx_rewrites_plan(proto: &pb::ModelProto, shape: &[usize]) -> Result<TypedSimpleState> {
+    let mut proto = proto.clone();
+    let done = inference::rewrite::apply(&mut proto);
+    anyhow::ensure!(!done.is_empty(), "no ONNX rewrite applies");
+    plain_plan(&typed_model(&proto, shape)?)
 }
 
 fn nhwc_decluttered(typed: &TypedModel) -> Result<TypedModel> {
@@ -941,6 +957,14 @@ fn profile_model(
     add(
         "plain + dualdrive kernels (inference::kernels)",
         Ok(kernels),
+    );
+    add(
+        "plain + portable subset of the kernels (Selection::Portable)",
+        selected_kernels_plan(&typed, inference::kernels::Selection::Portable),
+    );
+    add(
+        "plain + ONNX rewrites (inference::rewrite)",
+        onnx_rewrites_plan(&proto, &shape),
     );
     let tar = scratch.join(format!("{}.nnef.tar", spec.label.replace(' ', "_")));
     add("NNEF round trip, plain", nnef_plan(&typed, false, &tar));

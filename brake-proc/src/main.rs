@@ -49,11 +49,13 @@ struct Args {
     #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_BRAKE_MODEL")]
     model: PathBuf,
 
-    /// How tract optimises the plan: plain, nhwc (channels-last convolutions, checked against
-    /// plain at start) or auto (build both, check they agree, keep the faster in a short race
-    /// at start). Plain by default: measured 17-28% faster than nhwc for the shipped detector
-    /// (docs/bench/tract-profile.md), and a start-up race on a busy machine can pick wrong.
-    #[arg(long, value_enum, default_value_t = Plan::Plain)]
+    /// How tract optimises the plan: by-cpu (the default: plain where our AVX-512 kernels run -
+    /// measured 17-28% faster than nhwc there for the shipped detector, docs/bench/tract-profile.md,
+    /// and a start-up race on a busy machine can pick wrong - and auto elsewhere, where nhwc
+    /// measured faster, docs/bench/s15-avx2-machine), plain,
+    /// nhwc (channels-last convolutions, checked against plain at start) or auto (build both,
+    /// check they agree, keep the faster in a short race at start).
+    #[arg(long, value_enum, default_value_t = Plan::ByCpu)]
     plan: Plan,
 
     /// Braking rule: paper (a confident in-lane vehicle means "too close": brake 1) or geometric

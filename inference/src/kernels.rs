@@ -162,10 +162,25 @@ fn fused_relu(model: &TypedModel, node: &TypedNode) -> Option<usize> {
     (zeros.iter().all(|&v| v == 0.0) && out_fact.shape == in_fact.shape).then_some(relu.id)
 }
 
+/// Which convolutions [`substitute`] replaces.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Selection {
+    /// Every convolution the kernels compute (the AVX-512 backend).
+    All,
+    /// Only the depthwise kernel's degenerate cases - one output channel per input channel, or
+    /// a 1x1 kernel from one input channel - where tract's matrix products have a dimension of
+    /// one and the portable loops beat them layer by layer on an AVX2-only CPU (the modified
+    /// PilotNet's one-channel 5x5 stem 28 vs 270 us, its 1x1 expansion 59 vs 191 us;
+    /// docs/bench/s15-avx2-machine/tract-profile.md). Whole models gained little or lost with
+    /// it (session 16), so the runtime does not use it; `bench --profile` times it.
+    Portable,
+}
+
 /// What replaces one tract `Conv` node, if our kernels compute it.
 fn plan_for(
     model: &TypedModel,
     node: &TypedNode,
+    selection: Selection,
 ) -> TractResult<Option<(KernelConv, &'static str, usize)>> {
     let Some(conv) = node.op_as::<Conv>() else {
         return Ok(None);
@@ -229,7 +244,12 @@ fn plan_for(
         && padding
             .iter()
             .all(|p| p.pad_before == 0 && p.pad_after == 0);
-    let (kernel, kind) = if one_channel_groups && w_shape == [out_channels, 1, kh, kw] {
+    let multiplier = out_channels / channels.max(1);
+    let degenerate = multiplier == 1 || (kh, kw) == (1, 1);
+    let (kernel, kind) = if one_channel_groups
+        && w_shape == [out_channels, 1, kh, kw]
+        && (selection == Selection::All || degenerate)
+    {
         let conv = DepthwiseConv::new(
             geometry,
             channels,
@@ -244,7 +264,8 @@ fn plan_for(
             DEPTHWISE
         };
         (Kernel::Depthwise(Arc::new(conv)), kind)
-    } else if pointwise && w_shape == [out_channels, channels, 1, 1] {
+    } else if pointwise && w_shape == [out_channels, channels, 1, 1] && selection == Selection::All
+    {
         let conv = PointwiseConv::new(
             channels,
             out_channels,
@@ -272,11 +293,14 @@ fn plan_for(
 
 /// `model` with every convolution our kernels compute replaced by a [`KernelConv`] (its ReLU
 /// folded in), and the list of replaced nodes. The model is unchanged when the list is empty.
-pub fn substitute(model: &TypedModel) -> TractResult<(TypedModel, Vec<Rewritten>)> {
+pub fn substitute(
+    model: &TypedModel,
+    selection: Selection,
+) -> TractResult<(TypedModel, Vec<Rewritten>)> {
     let mut plans = Vec::new();
     for id in model.eval_order()? {
         let node = model.node(id);
-        if let Some((op, kind, last)) = plan_for(model, node)? {
+        if let Some((op, kind, last)) = plan_for(model, node, selection)? {
             plans.push((id, node.name.clone(), op, kind, last));
         }
     }
@@ -347,7 +371,7 @@ mod tests {
         ];
         for (bytes, shape, expected) in cases {
             let original = typed(&bytes, &shape);
-            let (substituted, done) = substitute(&original).expect("substitute");
+            let (substituted, done) = substitute(&original, Selection::All).expect("substitute");
             assert_eq!(kinds(&done), expected, "{shape:?}");
             let ours: Vec<String> = substituted
                 .nodes()
@@ -378,7 +402,7 @@ mod tests {
         graph.node.retain(|n| n.op_type != "Relu");
         graph.output[0].name = "conv".to_string();
         let original = typed(&proto.encode_to_vec(), &[1, 1, 12, 16]);
-        let (substituted, done) = substitute(&original).expect("substitute");
+        let (substituted, done) = substitute(&original, Selection::All).expect("substitute");
         assert_eq!(kinds(&done), [DEPTHWISE]);
         let input = ramp(&[1, 1, 12, 16]);
         let (a, b) = (run(&original, &input), run(&substituted, &input));
@@ -387,11 +411,63 @@ mod tests {
     }
 
     #[test]
+    fn the_portable_subset_takes_only_the_degenerate_convolutions_of_the_shipped_models() {
+        let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        // (file, input, depthwise kernels expected, a convolution that must stay tract's)
+        let cases = [
+            // the one-channel 5x5 stem, its 1x1 expansion to 24 channels and the four
+            // depthwise convolutions; every 1x1 over many channels stays tract's
+            (
+                "pilotnet_modified.onnx",
+                [1, 1, 120, 160],
+                6,
+                "/features/features.2/Conv",
+            ),
+            // dense convolutions only; the first reads one channel but has 24 5x5 filters
+            (
+                "pilotnet.onnx",
+                [1, 1, 120, 160],
+                0,
+                "/features/features.0/Conv",
+            ),
+            // the 19 depthwise convolutions (backbone and heads), not the one-channel 3x3 stem
+            // with 16 filters
+            (
+                "detector.onnx",
+                [1, 1, 192, 256],
+                19,
+                "/stem/stem.0/stem.0.0/Conv",
+            ),
+        ];
+        for (file, shape, expected, kept) in cases {
+            let bytes = std::fs::read(models.join(file)).expect("shipped model");
+            let original = typed(&bytes, &shape);
+            let (substituted, done) = substitute(&original, Selection::Portable).expect(file);
+            assert!(
+                done.iter()
+                    .all(|r| r.kind == DEPTHWISE || r.kind == DEPTHWISE_RELU),
+                "{file}: {done:?}"
+            );
+            assert!(done.iter().all(|r| r.node != kept), "{file}: {done:?}");
+            assert_eq!(done.len(), expected, "{file}: {done:?}");
+            let (_, all) = substitute(&original, Selection::All).expect(file);
+            assert!(all.len() > done.len(), "{file}: the full set is larger");
+            if expected > 0 {
+                let input = ramp(&shape);
+                let (a, b) = (run(&original, &input), run(&substituted, &input));
+                let scale = a.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+                let diff = crate::max_abs_diff(&a, &b);
+                assert!(diff <= 1e-5 * scale, "{file}: max |diff| {diff}");
+            }
+        }
+    }
+
+    #[test]
     fn a_graph_without_convolutions_is_left_alone() {
         let meta = synthetic::steering_metadata("tiny", 4, 4);
         let bytes = synthetic::steering_model(&meta, [1, 1, 4, 4], 1, 0.5, 0.1);
         let original = typed(&bytes, &[1, 1, 4, 4]);
-        let (_, done) = substitute(&original).expect("substitute");
+        let (_, done) = substitute(&original, Selection::All).expect("substitute");
         assert!(done.is_empty(), "{done:?}");
     }
 }

@@ -135,6 +135,22 @@ pub enum Optimisation {
     Auto,
 }
 
+impl Optimisation {
+    /// The default of both model processes: [`Optimisation::Plain`] where our AVX-512 kernels
+    /// run ([`crate::kernels::available`]; measured there plain + kernels is the fastest plan
+    /// for all three shipped models, and a start-up race on a busy machine can pick wrong),
+    /// [`Optimisation::Auto`] elsewhere: without the kernels the fastest plan depends on the
+    /// model (on an AVX2-only CPU channels-last won for PilotNet and the detector, plain for
+    /// the modified PilotNet; docs/bench/s15-avx2-machine/tract-profile.md).
+    pub fn for_this_cpu() -> Self {
+        if kernels::available() {
+            Optimisation::Plain
+        } else {
+            Optimisation::Auto
+        }
+    }
+}
+
 /// Which load-time graph changes [`ModelFile::into_model_with`] makes (each is checked
 /// against the unchanged plan before it is used).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -344,8 +360,13 @@ impl ModelFile {
             Rewrites::Apply => kernels::available(),
             Rewrites::OnnxOnly => false,
         };
+        // Without AVX-512 not even the portable subset (`kernels::Selection::Portable`) pays
+        // (session 16, an AVX2-only CPU, `bench --profile`, docs/bench/s16-avx2-machine): the
+        // detector ran 5.43 ms with it against 5.00 with the channels-last plan alone, and
+        // modified PilotNet gained 6% over the ONNX rewrites (0.494 vs 0.524 ms) - not worth a
+        // per-model rule.
         if use_kernels {
-            match kernels::substitute(&original) {
+            match kernels::substitute(&original, kernels::Selection::All) {
                 Ok((_, done)) if done.is_empty() => {}
                 Ok((candidate, done)) => return self.verified(original, candidate, done),
                 Err(e) => {
@@ -935,7 +956,8 @@ mod tests {
                 },
             ],
         };
-        for (file, expect, convs) in [
+        // (file, expectation, convolutions substituted with AVX-512; none without)
+        for (file, expect, all) in [
             ("pilotnet.onnx", Expect::steering(), 1),
             ("pilotnet_modified.onnx", Expect::steering(), 12),
             ("detector.onnx", detector, 39),
@@ -943,12 +965,10 @@ mod tests {
             let (ours, done) = shipped_outputs(file, &expect, Rewrites::Apply);
             let (tracts, none) = shipped_outputs(file, &expect, Rewrites::Skip);
             assert!(none.is_empty());
-            if !kernels::available() {
-                assert!(done.iter().all(|r| !r.kind.contains("kernel")), "{done:?}");
-                continue;
-            }
             eprintln!("{file}: {done:?}");
-            assert_eq!(done.len(), convs, "{file}: {done:?}");
+            let convs = if kernels::available() { all } else { 0 };
+            let kernels_used = done.iter().filter(|r| r.kind.contains("kernel")).count();
+            assert_eq!(kernels_used, convs, "{file}: {done:?}");
             for (a, b) in ours.iter().zip(&tracts) {
                 let scale = b.iter().fold(1.0f32, |m, v| m.max(v.abs()));
                 assert!(

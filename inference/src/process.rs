@@ -27,16 +27,23 @@ pub struct LoopArgs {
 }
 
 /// `--plan`: how tract optimises the plan.
-#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Plan {
+    /// Plain where our AVX-512 kernels run, auto elsewhere.
+    // = crate::Optimisation::for_this_cpu
+    ByCpu,
+    /// tract's default optimisation.
     Plain,
+    /// Channels-last convolutions, checked against plain at start.
     Nhwc,
+    /// Build plain and nhwc, check they agree, keep the faster in a short race at start.
     Auto,
 }
 
 impl From<Plan> for crate::Optimisation {
     fn from(plan: Plan) -> Self {
         match plan {
+            Plan::ByCpu => crate::Optimisation::for_this_cpu(),
             Plan::Plain => crate::Optimisation::Plain,
             Plan::Nhwc => crate::Optimisation::ConvNhwc,
             Plan::Auto => crate::Optimisation::Auto,
@@ -164,4 +171,33 @@ fn model_name_for(model: &crate::Model) -> String {
 /// stream of bad frames cannot flood the log.
 pub fn worth_logging(occurrence: u64) -> bool {
     occurrence <= 5 || occurrence.rem_euclid(100) == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::Optimisation;
+
+    #[test]
+    fn the_default_plan_is_plain_only_where_our_kernels_run() {
+        let by_cpu = Optimisation::from(Plan::ByCpu);
+        if crate::kernels::available() {
+            assert_eq!(by_cpu, Optimisation::Plain);
+        } else {
+            assert_eq!(by_cpu, Optimisation::Auto);
+        }
+        assert_eq!(Optimisation::from(Plan::Plain), Optimisation::Plain);
+        assert_eq!(Optimisation::from(Plan::Nhwc), Optimisation::ConvNhwc);
+        assert_eq!(Optimisation::from(Plan::Auto), Optimisation::Auto);
+    }
+
+    #[test]
+    fn plan_names_on_the_command_line() {
+        use clap::ValueEnum;
+        let names: Vec<String> = Plan::value_variants()
+            .iter()
+            .filter_map(|p| p.to_possible_value().map(|v| v.get_name().to_string()))
+            .collect();
+        assert_eq!(names, ["by-cpu", "plain", "nhwc", "auto"]);
+    }
 }

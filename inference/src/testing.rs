@@ -141,7 +141,8 @@ impl Binary {
         }
     }
 
-    /// `--bench 3` on the shipped model `name` succeeds and prints the latency line.
+    /// `--bench 3` on the shipped model `name` succeeds and prints the latency line with the
+    /// plan this CPU gets by default.
     pub fn assert_bench_runs(&self, name: &str) {
         let out = Command::new(self.path)
             .arg("--model")
@@ -155,6 +156,14 @@ impl Binary {
             "{name}: {}",
             String::from_utf8_lossy(&out.stderr)
         );
-        assert!(String::from_utf8_lossy(&out.stdout).contains("p99"));
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(stdout.contains("p99"), "{name}: {stdout}");
+        // The default plan (`--plan by-cpu`): plain where our kernels run, else the start-up
+        // race between plain and conv_nhwc, whose outcome names both.
+        if crate::kernels::available() {
+            assert!(stdout.contains("(plain)"), "{name}: {stdout}");
+        } else {
+            assert!(stdout.contains("conv_nhwc"), "{name}: {stdout}");
+        }
     }
 }

@@ -32,9 +32,10 @@ struct Args {
     #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_STEER_MODEL")]
     model: PathBuf,
 
-    /// How tract optimises the plan: plain (tract's default), nhwc (channels-last convolutions,
-    /// checked against plain at start) or auto (build both, keep the faster).
-    #[arg(long, value_enum, default_value_t = Plan::Plain)]
+    /// How tract optimises the plan: by-cpu (plain where our AVX-512 kernels run, auto
+    /// elsewhere), plain (tract's default), nhwc (channels-last convolutions, checked against
+    /// plain at start) or auto (build both, keep the faster in a short race at start).
+    #[arg(long, value_enum, default_value_t = Plan::ByCpu)]
     plan: Plan,
 
     /// Mirror averaging (on by default): also run the model on the horizontally mirrored frame
@@ -470,5 +471,6 @@ mod tests {
             assert!(help.contains(flag), "{flag} missing from --help");
         }
         assert!(help.contains(DEFAULT_MODEL));
+        assert!(help.contains("[default: by-cpu]"), "{help}");
     }
 }
