@@ -236,7 +236,8 @@ fn parameter_count(path: &Path) -> Result<(u64, usize)> {
 }
 
 /// Loads the model as its process does: with steer-proc's and brake-proc's default plan
-/// (`--plan by-cpu`: plain with our kernels on AVX-512, else the faster of plain and nhwc), the
+/// (`--plan by-cpu`: plain with our kernels on AVX-512, else the start-up race of tract's plain
+/// and nhwc plans and, with AVX2, plain with our kernels), the
 /// detector with brake-proc's
 /// output expectations (anchor count from the metadata).
 fn load(spec: &Spec) -> Result<Model> {

@@ -360,7 +360,8 @@ fn plain_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
     typed.clone().into_optimized()?.into_runnable()?.spawn()
 }
 
-/// The plain plan with our kernels substituted (what `inference::Model` runs on AVX-512).
+/// The plain plan with our kernels substituted (what `inference::Model` runs on AVX-512, and
+/// one of the start-up race's plans with AVX2).
 fn kernels_plan(typed: &TypedModel) -> Result<TypedSimpleState> {
     selected_kernels_plan(typed, inference::kernels::Selection::All)
 }
@@ -750,7 +751,8 @@ fn profile_model(
     let mut nhwc = nhwc_plan(&typed)?;
     let (nhwc_nodes, nhwc_walls, nhwc_unhooked) =
         profile_state(&mut nhwc, &input, &onnx, warmup, runs)?;
-    // Our kernels need AVX-512: elsewhere this plan is the portable fallback, still profiled.
+    // Our kernels run AVX-512 or AVX2: elsewhere this plan is the portable fallback, still
+    // profiled.
     let mut kernels = kernels_plan(&typed)?;
     let (kernels_nodes, kernels_walls, kernels_unhooked) =
         profile_state(&mut kernels, &input, &onnx, warmup, runs)?;
@@ -959,8 +961,8 @@ fn profile_model(
         Ok(kernels),
     );
     add(
-        "plain + portable subset of the kernels (Selection::Portable)",
-        selected_kernels_plan(&typed, inference::kernels::Selection::Portable),
+        "plain + our depthwise kernels only (Selection::DepthwiseOnly)",
+        selected_kernels_plan(&typed, inference::kernels::Selection::DepthwiseOnly),
     );
     add(
         "plain + ONNX rewrites (inference::rewrite)",

@@ -49,12 +49,13 @@ struct Args {
     #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_BRAKE_MODEL")]
     model: PathBuf,
 
-    /// How tract optimises the plan: by-cpu (the default: plain where our AVX-512 kernels run -
-    /// measured 17-28% faster than nhwc there for the shipped detector, docs/bench/tract-profile.md,
-    /// and a start-up race on a busy machine can pick wrong - and auto elsewhere, where nhwc
-    /// measured faster, docs/bench/s15-avx2-machine), plain,
-    /// nhwc (channels-last convolutions, checked against plain at start) or auto (build both,
-    /// check they agree, keep the faster in a short race at start).
+    /// How tract optimises the plan: by-cpu (the default: plain with our kernels where the CPU
+    /// has AVX-512 - measured 17-28% faster than nhwc there for the shipped detector,
+    /// docs/bench/tract-profile.md, and a start-up race on a busy machine can pick wrong - and
+    /// auto elsewhere), plain, nhwc (channels-last convolutions, checked against plain at
+    /// start) or auto (build tract's plain and nhwc plans - with AVX2 also plain with our
+    /// kernels, all or depthwise only - check they agree, keep the fastest in a short race at
+    /// start; the log's "model loaded" line names the winner).
     #[arg(long, value_enum, default_value_t = Plan::ByCpu)]
     plan: Plan,
 

@@ -76,9 +76,12 @@ fn main() {
             DepthwisePath::RowBlocked,
             DepthwisePath::ChannelBlocked,
         ];
+        // Backends this CPU lacks are skipped (they would fall back to portable).
         let variants = paths
             .map(|p| (Backend::Avx512, Some(p)))
             .into_iter()
+            .chain(paths.map(|p| (Backend::Avx2, Some(p))))
+            .filter(|(backend, _)| Backend::runs(*backend))
             .chain(std::iter::once((Backend::Portable, None)));
         for (backend, path) in variants {
             let conv = DepthwiseConv::new(g, c, m, w.clone(), vec![0.0; c * m], Activation::Relu)
@@ -88,7 +91,7 @@ fn main() {
                 Some(p) => match conv.with_path(p) {
                     Ok(conv) => {
                         let mark = if p == picked { " (picked)" } else { "" };
-                        (conv, format!("Avx512 {p:?}{mark}"))
+                        (conv, format!("{backend:?} {p:?}{mark}"))
                     }
                     Err(_) => continue,
                 },
@@ -130,7 +133,8 @@ fn main() {
     for (name, i, o, p) in pw {
         let input = vec![0.5; i * p];
         let mut out = vec![0.0; o * p];
-        for backend in [Backend::Avx512, Backend::Portable] {
+        let backends = [Backend::Avx512, Backend::Avx2, Backend::Portable];
+        for backend in backends.into_iter().filter(|b| Backend::runs(*b)) {
             let conv =
                 PointwiseConv::new(i, o, p, vec![0.01; i * o], vec![0.0; o], Activation::Relu)
                     .expect("valid layer")

@@ -297,6 +297,26 @@ impl DepthwiseConv {
                 // the buffer lengths were checked or sized above (see `avx512::run`).
                 unsafe { avx512::run(self, input, output, scratch, batch) }
             }
+            #[cfg(target_arch = "x86_64")]
+            Backend::Avx2 if self.path == Path::ChannelBlocked => {
+                let needed = avx2::channel_blocked_scratch(self);
+                if scratch.len() < needed {
+                    scratch.resize(needed, 0.0);
+                }
+                // SAFETY: as below; the scratch holds the padded tile and the result tile.
+                unsafe { avx2::run_channel_blocked(self, input, output, scratch) }
+            }
+            #[cfg(target_arch = "x86_64")]
+            Backend::Avx2 => {
+                let needed = phases_len + self.span().next_multiple_of(8);
+                if scratch.len() < needed {
+                    scratch.resize(needed, 0.0);
+                }
+                let (phases, acc) = scratch.split_at_mut(phases_len);
+                // SAFETY: Avx2 only when the CPU reports avx2 and fma (`Backend::available`);
+                // the buffer lengths were checked or sized above (see `avx2::run`).
+                unsafe { avx2::run(self, input, output, phases, acc) }
+            }
             _ => {
                 let needed = phases_len + g.out_h * self.plane_w;
                 if scratch.len() < needed {
@@ -389,6 +409,515 @@ fn portable_accumulate(
     if relu {
         for a in acc.iter_mut() {
             *a = a.max(0.0);
+        }
+    }
+}
+
+/// AVX2 + FMA: the AVX-512 module's flattened and row-blocked walks with 8-lane vectors
+/// (masked loads and stores for the tails; no compress, so the flattened walk accumulates
+/// into a scratch row and copies the output columns out) and its channel-blocked walk with 8
+/// channels per vector.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use super::{DepthwiseConv, Path};
+    use crate::Activation;
+    use std::arch::x86_64::*;
+
+    /// Lanes `0..left` set (all 8 from 8 on).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn mask(left: usize) -> __m256i {
+        let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+        _mm256_cmpgt_epi32(_mm256_set1_epi32(left.min(8) as i32), lanes)
+    }
+
+    /// One stride-2 phase row: zeros outside `[first, end)`, and inside
+    /// `src[2 * (k0 + j - first) + parity]` (every other input value: two loads, two lane
+    /// permutes and a half swap per 8 outputs; `src` holds `in_w` values).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn phase_row_stride2(
+        row: &mut [f32],
+        (first, end): (usize, usize),
+        src: *const f32,
+        in_w: usize,
+        (k0, parity): (usize, usize),
+    ) {
+        let even = _mm256_setr_epi32(0, 2, 4, 6, 1, 3, 5, 7);
+        row[..first].fill(0.0);
+        row[end..].fill(0.0);
+        let out = row.as_mut_ptr().add(first);
+        let n = end - first;
+        // Unmasked while 16 inputs and 8 outputs fit (masked moves are slow on AMD's cores);
+        // the rest one value at a time.
+        let mut t = 0;
+        while t + 8 <= n && 2 * (k0 + t) + parity + 16 <= in_w {
+            let x = 2 * (k0 + t) + parity;
+            let a = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x)), even);
+            let b = _mm256_permutevar8x32_ps(_mm256_loadu_ps(src.add(x + 8)), even);
+            _mm256_storeu_ps(out.add(t), _mm256_permute2f128_ps(a, b, 0x20));
+            t += 8;
+        }
+        while t < n {
+            *out.add(t) = *src.add(2 * (k0 + t) + parity);
+            t += 1;
+        }
+    }
+
+    /// The portable `write_phases` with the stride-2 rows vectorised (the stride-1 rows are
+    /// plain copies already).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn write_phases(conv: &DepthwiseConv, plane: &[f32], phases: &mut [f32]) {
+        let g = &conv.geometry;
+        if g.stride_w != 2 {
+            conv.write_phases(plane, phases);
+            return;
+        }
+        let (pw, plane_len) = (conv.plane_w, conv.plane_h * conv.plane_w);
+        for p in 0..g.stride_h {
+            for i in 0..conv.plane_h {
+                let iy = (i * g.stride_h + p) as isize - g.pad_top as isize;
+                for (q, &(first, end)) in conv.phase_columns.iter().enumerate() {
+                    let row = &mut phases[(p * 2 + q) * plane_len + i * pw..][..pw];
+                    if iy < 0 || iy as usize >= g.in_h || first >= end {
+                        row.fill(0.0);
+                        continue;
+                    }
+                    let src = plane[iy as usize * g.in_w..][..g.in_w].as_ptr();
+                    // Column j reads input column x = 2j + q - pad_left = 2k + parity.
+                    let parity = (q + g.pad_left) % 2;
+                    let k0 = (2 * first + q - g.pad_left - parity) / 2;
+                    phase_row_stride2(row, (first, end), src, g.in_w, (k0, parity));
+                }
+            }
+        }
+    }
+
+    /// The flattened walk of one output channel into `acc` (`n` positions, bias and ReLU
+    /// applied): four vectors per pass over the taps, then single masked vectors.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn accumulate(
+        phases: *const f32,
+        offsets: &[usize],
+        weights: &[f32],
+        (bias, relu): (f32, bool),
+        acc: *mut f32,
+        n: usize,
+    ) {
+        let b = _mm256_set1_ps(bias);
+        let zero = _mm256_setzero_ps();
+        let mut f = 0;
+        while f + 32 <= n {
+            let mut a = [b; 4];
+            for (&offset, &w) in offsets.iter().zip(weights) {
+                let w = _mm256_set1_ps(w);
+                let p = phases.add(offset + f);
+                for (k, sum) in a.iter_mut().enumerate() {
+                    *sum = _mm256_fmadd_ps(_mm256_loadu_ps(p.add(8 * k)), w, *sum);
+                }
+            }
+            for (k, sum) in a.into_iter().enumerate() {
+                let v = if relu { _mm256_max_ps(sum, zero) } else { sum };
+                _mm256_storeu_ps(acc.add(f + 8 * k), v);
+            }
+            f += 32;
+        }
+        while f < n {
+            let m = mask(n - f);
+            let mut a = b;
+            for (&offset, &w) in offsets.iter().zip(weights) {
+                let x = _mm256_maskload_ps(phases.add(offset + f), m);
+                a = _mm256_fmadd_ps(x, _mm256_set1_ps(w), a);
+            }
+            if relu {
+                a = _mm256_max_ps(a, zero);
+            }
+            _mm256_maskstore_ps(acc.add(f), m, a);
+            f += 8;
+        }
+    }
+
+    /// Output rows `y..y + R` of one channel, `X` vectors wide from column `x` (`width`
+    /// valid columns), column by column: each phase row is loaded once for every output row
+    /// it is a tap of.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn tile<const R: usize, const X: usize>(
+        conv: &DepthwiseConv,
+        phases: *const f32,
+        weights: &[f32],
+        (bias, relu): (f32, bool),
+        out: *mut f32,
+        (y, x, width): (usize, usize, usize),
+    ) {
+        let pw = conv.plane_w;
+        let masks: [__m256i; X] = std::array::from_fn(|k| mask(width.saturating_sub(8 * k)));
+        let full = width == 8 * X;
+        let mut acc = [[_mm256_set1_ps(bias); X]; R];
+        for column in &conv.columns {
+            let at = phases.add(column.base + y * pw + x);
+            match column.taps.as_slice() {
+                [t0] => column_taps::<R, X, 1>(&mut acc, at, pw, [weights[*t0]], &masks, full),
+                [t0, t1] => column_taps::<R, X, 2>(
+                    &mut acc,
+                    at,
+                    pw,
+                    [weights[*t0], weights[*t1]],
+                    &masks,
+                    full,
+                ),
+                [t0, t1, t2] => column_taps::<R, X, 3>(
+                    &mut acc,
+                    at,
+                    pw,
+                    [weights[*t0], weights[*t1], weights[*t2]],
+                    &masks,
+                    full,
+                ),
+                // Row-blocked is only taken when every column has at most three taps.
+                _ => unreachable!("row-blocked column with more than 3 taps"),
+            }
+        }
+        let zero = _mm256_setzero_ps();
+        let out_w = conv.geometry.out_w;
+        for (j, row) in acc.iter().enumerate() {
+            let o = out.add((y + j) * out_w + x);
+            for k in 0..X {
+                let v = if relu {
+                    _mm256_max_ps(row[k], zero)
+                } else {
+                    row[k]
+                };
+                if full {
+                    _mm256_storeu_ps(o.add(8 * k), v);
+                } else {
+                    _mm256_maskstore_ps(o.add(8 * k), masks[k], v);
+                }
+            }
+        }
+    }
+
+    /// Rows `0..R + A - 1` of one column at `at` (row pitch `pw`); row `r` is tap `a` of
+    /// output row `r - a`. `full`: all `8 * X` columns are valid (unmasked loads; masked
+    /// moves are slow on AMD's cores).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn column_taps<const R: usize, const X: usize, const A: usize>(
+        acc: &mut [[__m256; X]; R],
+        at: *const f32,
+        pw: usize,
+        weights: [f32; A],
+        masks: &[__m256i; X],
+        full: bool,
+    ) {
+        let w: [__m256; A] = std::array::from_fn(|a| _mm256_set1_ps(weights[a]));
+        for r in 0..R + A - 1 {
+            let p = at.add(r * pw);
+            let v: [__m256; X] = std::array::from_fn(|k| {
+                if full {
+                    _mm256_loadu_ps(p.add(8 * k))
+                } else {
+                    _mm256_maskload_ps(p.add(8 * k), masks[k])
+                }
+            });
+            for a in 0..A {
+                if r >= a && r - a < R {
+                    for k in 0..X {
+                        acc[r - a][k] = _mm256_fmadd_ps(v[k], w[a], acc[r - a][k]);
+                    }
+                }
+            }
+        }
+    }
+
+    /// One output channel written straight into `out` in blocks of 4 rows x 16 columns.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn row_blocked(
+        conv: &DepthwiseConv,
+        phases: *const f32,
+        weights: &[f32],
+        bias_relu: (f32, bool),
+        out: *mut f32,
+    ) {
+        let (out_h, out_w) = (conv.geometry.out_h, conv.geometry.out_w);
+        let mut x = 0;
+        while x < out_w {
+            let width = (out_w - x).min(16);
+            let mut y = 0;
+            if width > 8 {
+                while y + 4 <= out_h {
+                    tile::<4, 2>(conv, phases, weights, bias_relu, out, (y, x, width));
+                    y += 4;
+                }
+                while y < out_h {
+                    tile::<1, 2>(conv, phases, weights, bias_relu, out, (y, x, width));
+                    y += 1;
+                }
+            } else {
+                while y + 4 <= out_h {
+                    tile::<4, 1>(conv, phases, weights, bias_relu, out, (y, x, width));
+                    y += 4;
+                }
+                while y < out_h {
+                    tile::<1, 1>(conv, phases, weights, bias_relu, out, (y, x, width));
+                    y += 1;
+                }
+            }
+            x += width;
+        }
+    }
+
+    pub(super) fn channel_blocked_scratch(conv: &DepthwiseConv) -> usize {
+        let (ph, pw) = super::avx512::padded(conv);
+        (ph * pw + conv.geometry.out_len()) * 8
+    }
+
+    /// Transposes 8 vectors in place: afterwards `r[j]` lane `i` is the old `r[i]` lane `j`.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn transpose8(r: &mut [__m256; 8]) {
+        let t: [__m256; 8] = std::array::from_fn(|k| {
+            let (a, b) = (r[k / 2 * 2], r[k / 2 * 2 + 1]);
+            if k % 2 == 0 {
+                _mm256_unpacklo_ps(a, b)
+            } else {
+                _mm256_unpackhi_ps(a, b)
+            }
+        });
+        // u[4h + k]: rows 4h..4h+3 of columns k and k + 4 (one per 128-bit half).
+        let mut u = [_mm256_setzero_ps(); 8];
+        for h in 0..2 {
+            let (t0, t1, t2, t3) = (t[4 * h], t[4 * h + 1], t[4 * h + 2], t[4 * h + 3]);
+            u[4 * h] = _mm256_shuffle_ps::<0x44>(t0, t2);
+            u[4 * h + 1] = _mm256_shuffle_ps::<0xEE>(t0, t2);
+            u[4 * h + 2] = _mm256_shuffle_ps::<0x44>(t1, t3);
+            u[4 * h + 3] = _mm256_shuffle_ps::<0xEE>(t1, t3);
+        }
+        for k in 0..4 {
+            r[k] = _mm256_permute2f128_ps::<0x20>(u[k], u[4 + k]);
+            r[k + 4] = _mm256_permute2f128_ps::<0x31>(u[k], u[4 + k]);
+        }
+    }
+
+    /// The AVX-512 module's channel-blocked walk with 8 channels per vector: per block of 8
+    /// channels, the block's input rows transposed into a zero-padded channel-last tile
+    /// (`[ph][pw][8]`), 8 channels per multiply-add into `[out_len][8]`, transposed back into
+    /// the channels' planes. Full vectors move unmasked; row tails and the last block's
+    /// missing channels are masked or skipped, so nothing outside `input`/`output` is touched.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run_channel_blocked(
+        conv: &DepthwiseConv,
+        input: &[f32],
+        output: &mut [f32],
+        scratch: &mut [f32],
+    ) {
+        let g = &conv.geometry;
+        let (ph, pw) = super::avx512::padded(conv);
+        let taps = conv.tap_offsets.len();
+        let out_len = g.out_len();
+        let (tile, result) = scratch.split_at_mut(ph * pw * 8);
+        let (tile, result) = (tile.as_mut_ptr(), result.as_mut_ptr());
+        let relu = conv.activation == Activation::Relu;
+        let zero = _mm256_setzero_ps();
+        for block in 0..conv.in_channels.div_ceil(8) {
+            let c0 = block * 8;
+            let channels = (conv.in_channels - c0).min(8);
+            let base = input.as_ptr().add(c0 * g.in_len());
+            // Only the padding: the input's part is overwritten below.
+            let (rows_from, rows_to) = (g.pad_top.min(ph), (g.pad_top + g.in_h).min(ph));
+            let (cols_from, cols_to) = (g.pad_left.min(pw), (g.pad_left + g.in_w).min(pw));
+            for py in 0..ph {
+                let border_row = py < rows_from || py >= rows_to;
+                for px in 0..pw {
+                    if border_row || px < cols_from || px >= cols_to {
+                        _mm256_storeu_ps(tile.add((py * pw + px) * 8), zero);
+                    }
+                }
+            }
+            for iy in 0..g.in_h.min(ph.saturating_sub(g.pad_top)) {
+                let py = iy + g.pad_top;
+                let mut x0 = 0;
+                while x0 < g.in_w {
+                    let left = g.in_w - x0;
+                    let m = mask(left);
+                    let mut r = [zero; 8];
+                    for (i, v) in r.iter_mut().enumerate().take(channels) {
+                        let at = base.add(i * g.in_len() + iy * g.in_w + x0);
+                        *v = if left >= 8 {
+                            _mm256_loadu_ps(at)
+                        } else {
+                            _mm256_maskload_ps(at, m)
+                        };
+                    }
+                    transpose8(&mut r);
+                    let columns = left.min(8).min(pw.saturating_sub(x0 + g.pad_left));
+                    let row = tile.wrapping_add((py * pw + x0 + g.pad_left) * 8);
+                    for (j, v) in r.iter().enumerate().take(columns) {
+                        _mm256_storeu_ps(row.add(j * 8), *v);
+                    }
+                    x0 += 8;
+                }
+            }
+            // The 16-channel packing of the weights and bias; this block is one half of one.
+            let (block16, half) = (c0 / 16, c0 % 16);
+            let w = conv.block_weights.as_ptr().add(block16 * taps * 16 + half);
+            let b = _mm256_loadu_ps(conv.block_bias.as_ptr().add(block16 * 16 + half));
+            let block_args = (tile as *const f32, pw, w, b, relu, result);
+            match (g.kernel_h, g.kernel_w) {
+                (3, 3) => block_compute::<3, 3>(conv, block_args),
+                (5, 5) => block_compute::<5, 5>(conv, block_args),
+                (kh, kw) => block_compute_any(conv, (kh, kw), block_args),
+            }
+            let mut p0 = 0;
+            while p0 < out_len {
+                let n = (out_len - p0).min(8);
+                let mut r = [zero; 8];
+                for (j, v) in r.iter_mut().enumerate().take(n) {
+                    *v = _mm256_loadu_ps(result.add((p0 + j) * 8));
+                }
+                transpose8(&mut r);
+                let m = mask(n);
+                for (i, v) in r.iter().enumerate().take(channels) {
+                    let at = output.as_mut_ptr().add((c0 + i) * out_len + p0);
+                    if n == 8 {
+                        _mm256_storeu_ps(at, *v);
+                    } else {
+                        _mm256_maskstore_ps(at, m, *v);
+                    }
+                }
+                p0 += 8;
+            }
+        }
+    }
+
+    /// Tile, its row pitch, the block's weights (16-channel pitch per tap) and bias, ReLU,
+    /// and the result tile.
+    type BlockArgs = (*const f32, usize, *const f32, __m256, bool, *mut f32);
+
+    /// The channel-blocked multiply-adds for a `KH x KW` kernel: the weights in registers
+    /// for the whole block (up to 25 of 16 registers spill for 5x5; they stay in L1), four
+    /// output pixels in flight.
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    unsafe fn block_compute<const KH: usize, const KW: usize>(
+        conv: &DepthwiseConv,
+        (tile, pw, w, b, relu, result): BlockArgs,
+    ) {
+        let g = &conv.geometry;
+        let (sh, sw) = (g.stride_h, g.stride_w);
+        let wv: [[__m256; KW]; KH] = std::array::from_fn(|dy| {
+            std::array::from_fn(|dx| _mm256_loadu_ps(w.add((dy * KW + dx) * 16)))
+        });
+        let zero = _mm256_setzero_ps();
+        for y in 0..g.out_h {
+            let mut x = 0;
+            while x + 4 <= g.out_w {
+                let mut acc = [b; 4];
+                for (dy, wrow) in wv.iter().enumerate() {
+                    let row = tile.add(((y * sh + dy) * pw + x * sw) * 8);
+                    for (dx, wt) in wrow.iter().enumerate() {
+                        for (k, a) in acc.iter_mut().enumerate() {
+                            let v = _mm256_loadu_ps(row.add((k * sw + dx) * 8));
+                            *a = _mm256_fmadd_ps(v, *wt, *a);
+                        }
+                    }
+                }
+                for (k, a) in acc.into_iter().enumerate() {
+                    let v = if relu { _mm256_max_ps(a, zero) } else { a };
+                    _mm256_storeu_ps(result.add((y * g.out_w + x + k) * 8), v);
+                }
+                x += 4;
+            }
+            while x < g.out_w {
+                let mut a = b;
+                for (dy, wrow) in wv.iter().enumerate() {
+                    let row = tile.add(((y * sh + dy) * pw + x * sw) * 8);
+                    for (dx, wt) in wrow.iter().enumerate() {
+                        a = _mm256_fmadd_ps(_mm256_loadu_ps(row.add(dx * 8)), *wt, a);
+                    }
+                }
+                let v = if relu { _mm256_max_ps(a, zero) } else { a };
+                _mm256_storeu_ps(result.add((y * g.out_w + x) * 8), v);
+                x += 1;
+            }
+        }
+    }
+
+    /// [`block_compute`] for any kernel size (weights read per tap).
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn block_compute_any(
+        conv: &DepthwiseConv,
+        (kh, kw): (usize, usize),
+        (tile, pw, w, b, relu, result): BlockArgs,
+    ) {
+        let g = &conv.geometry;
+        let zero = _mm256_setzero_ps();
+        for y in 0..g.out_h {
+            for x in 0..g.out_w {
+                let mut acc = b;
+                for dy in 0..kh {
+                    let row = tile.add(((y * g.stride_h + dy) * pw + x * g.stride_w) * 8);
+                    for dx in 0..kw {
+                        let wv = _mm256_loadu_ps(w.add((dy * kw + dx) * 16));
+                        acc = _mm256_fmadd_ps(_mm256_loadu_ps(row.add(dx * 8)), wv, acc);
+                    }
+                }
+                if relu {
+                    acc = _mm256_max_ps(acc, zero);
+                }
+                _mm256_storeu_ps(result.add((y * g.out_w + x) * 8), acc);
+            }
+        }
+    }
+
+    /// The whole layer, one input channel at a time: its phase planes, then its outputs.
+    /// Reads stay inside the buffers: `input`/`output` lengths were checked by `run`,
+    /// `phases` holds one channel's planes, `acc` at least `span` values, and every tap's read
+    /// `offset + f` (f < span) lies in the planes (module docs).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn run(
+        conv: &DepthwiseConv,
+        input: &[f32],
+        output: &mut [f32],
+        phases: &mut [f32],
+        acc: &mut [f32],
+    ) {
+        let g = &conv.geometry;
+        let taps = conv.tap_offsets.len();
+        let relu = conv.activation == Activation::Relu;
+        let span = conv.span();
+        let row_blocked_walk = conv.path == Path::RowBlocked;
+        for ci in 0..conv.in_channels {
+            write_phases(conv, &input[ci * g.in_len()..][..g.in_len()], phases);
+            for m in 0..conv.multiplier {
+                let c = ci * conv.multiplier + m;
+                let weights = &conv.weights[c * taps..][..taps];
+                let out = &mut output[c * g.out_len()..][..g.out_len()];
+                if row_blocked_walk {
+                    row_blocked(
+                        conv,
+                        phases.as_ptr(),
+                        weights,
+                        (conv.bias[c], relu),
+                        out.as_mut_ptr(),
+                    );
+                    continue;
+                }
+                let offsets = &conv.tap_offsets;
+                let bias_relu = (conv.bias[c], relu);
+                accumulate(
+                    phases.as_ptr(),
+                    offsets,
+                    weights,
+                    bias_relu,
+                    acc.as_mut_ptr(),
+                    span,
+                );
+                for (y, row) in out.chunks_exact_mut(g.out_w).enumerate() {
+                    row.copy_from_slice(&acc[y * conv.plane_w..][..g.out_w]);
+                }
+            }
         }
     }
 }
@@ -759,7 +1288,7 @@ mod avx512 {
     }
 
     /// The padded input region a channel-blocked layer reads: rows and columns.
-    fn padded(conv: &DepthwiseConv) -> (usize, usize) {
+    pub(super) fn padded(conv: &DepthwiseConv) -> (usize, usize) {
         let g = &conv.geometry;
         (
             (g.out_h - 1) * g.stride_h + g.kernel_h,
@@ -1010,11 +1539,12 @@ mod tests {
         let bias = values(seed + 1, out_c);
         let input = values(seed + 2, in_c * in_h * in_w);
         let expected = reference::depthwise(&g, in_c, mult, &weights, &bias, activation, &input);
-        // The portable backend, and every AVX-512 path the layer allows (where the CPU has
-        // AVX-512; elsewhere `with_backend` falls back to portable and the rows repeat).
+        // The portable backend, and every AVX-512 and AVX2 path the layer allows (where the
+        // CPU has them; elsewhere `with_backend` falls back to portable and the rows repeat).
         let paths = [Path::Flattened, Path::RowBlocked, Path::ChannelBlocked];
         let variants = std::iter::once((Backend::Portable, None))
-            .chain(paths.map(|p| (Backend::Avx512, Some(p))));
+            .chain(paths.map(|p| (Backend::Avx512, Some(p))))
+            .chain(paths.map(|p| (Backend::Avx2, Some(p))));
         let mut ran = Vec::new();
         for (backend, path) in variants {
             let conv = DepthwiseConv::new(g, in_c, mult, weights.clone(), bias.clone(), activation)

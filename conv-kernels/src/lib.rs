@@ -10,11 +10,16 @@
 //!   `in_channels = 1`). Each input channel is split once into its stride phases (zero-padded),
 //!   which turns every tap into a contiguous shifted read, so one vector loop over the flattened
 //!   output serves all sizes — 4x5 maps as well as 60x80 ones.
-//! * [`PointwiseConv`]: 1x1, stride 1, unpadded, one group: a register-blocked 8 x 48 outer
-//!   product over the input channels, reading the NCHW input in place (no packing per run).
+//! * [`PointwiseConv`]: 1x1, stride 1, unpadded, one group: a register-blocked outer product
+//!   over the input channels, 8 output channels x 48 pixels with AVX-512 (reading the NCHW
+//!   input in place, no packing per run) and 6 x 16 with AVX2 (its 16 registers hold less; a
+//!   16-pixel strip of the input is copied once into a contiguous block when more than 18 output
+//!   channels read it, so the inner loop streams from L1 instead of striding over the map).
 //!
-//! Both pick AVX-512 at construction when the CPU has it and otherwise run a portable loop
-//! (auto-vectorised); [`Backend`] lets tests and benchmarks force either. [`reference`] holds
+//! Both pick AVX-512 at construction when the CPU has it, else AVX2 + FMA (the same blocking
+//! with 8-lane vectors; most x86-64 CPUs of the last decade, among them our CI machines), and
+//! otherwise run a portable loop (auto-vectorised for the baseline target, SSE2 without fused
+//! multiply-adds); [`Backend`] lets tests and benchmarks force any of them. [`reference`] holds
 //! the naive definitions the tests compare against.
 
 mod depthwise;
@@ -53,6 +58,9 @@ pub enum Backend {
     /// `std::arch` AVX-512F intrinsics (x86_64 only; chosen by [`Backend::detect`] when the
     /// CPU reports `avx512f`).
     Avx512,
+    /// `std::arch` AVX2 + FMA intrinsics (x86_64 only; chosen by [`Backend::detect`] when the
+    /// CPU reports both and no `avx512f`).
+    Avx2,
     /// Plain Rust loops shaped for the compiler's auto-vectoriser; runs everywhere.
     Portable,
 }
@@ -60,18 +68,38 @@ pub enum Backend {
 impl Backend {
     /// The fastest backend this CPU runs.
     pub fn detect() -> Self {
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            return Backend::Avx512;
+        if Backend::runs(Backend::Avx512) {
+            Backend::Avx512
+        } else if Backend::runs(Backend::Avx2) {
+            Backend::Avx2
+        } else {
+            Backend::Portable
         }
-        Backend::Portable
+    }
+
+    /// Whether this CPU runs `backend` (an AVX-512 CPU runs the AVX2 kernels too, so tests
+    /// there cover both).
+    pub fn runs(backend: Backend) -> bool {
+        match backend {
+            #[cfg(target_arch = "x86_64")]
+            Backend::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+            #[cfg(target_arch = "x86_64")]
+            Backend::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            Backend::Portable => true,
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => false,
+        }
     }
 
     /// `requested` when this CPU can run it, else [`Backend::Portable`].
     pub fn available(requested: Backend) -> Self {
-        match requested {
-            Backend::Avx512 if Backend::detect() == Backend::Avx512 => Backend::Avx512,
-            _ => Backend::Portable,
+        if Backend::runs(requested) {
+            requested
+        } else {
+            Backend::Portable
         }
     }
 }

@@ -7,8 +7,13 @@
 //!
 //! The model file is untouched; [`substitute`] returns a new typed model, and
 //! [`crate::ModelFile::into_model`] runs it against the unsubstituted plan on a probe input and
-//! keeps it only when they agree. Used only where the CPU has AVX-512 ([`available`]): the
-//! kernels' portable fallback is slower than tract.
+//! keeps it only when they agree. Where the CPU has AVX-512 ([`always_substituted`]) the
+//! kernels replace tract's in every plan: measured there they are the fastest for all three
+//! shipped models. With AVX2 + FMA only ([`available`]) the start-up race
+//! ([`crate::Optimisation::Auto`], the default there) puts them up against tract's own plans,
+//! all of them and the depthwise ones alone ([`Selection`]), because there tract's 1x1
+//! convolutions are as fast as ours on the detector's wide layers. The portable fallback
+//! (neither) is slower than tract and is not used.
 
 use std::cell::RefCell;
 use std::sync::Arc;
@@ -29,9 +34,20 @@ pub const DEPTHWISE_RELU: &str = "depthwise kernel + ReLU";
 pub const POINTWISE: &str = "1x1 kernel";
 pub const POINTWISE_RELU: &str = "1x1 kernel + ReLU";
 
-/// Whether this CPU runs the kernels' fast path (AVX-512F).
+/// Whether this CPU runs the kernels vectorised (AVX-512F, or AVX2 + FMA).
 pub fn available() -> bool {
+    Backend::detect() != Backend::Portable
+}
+
+/// Whether the kernels replace tract's in every plan without a race (AVX-512F: measured the
+/// fastest there for all three shipped models).
+pub fn always_substituted() -> bool {
     Backend::detect() == Backend::Avx512
+}
+
+/// The kernels' instruction set on this CPU, for logs and reports.
+pub fn backend() -> Backend {
+    Backend::detect()
 }
 
 thread_local! {
@@ -165,15 +181,15 @@ fn fused_relu(model: &TypedModel, node: &TypedNode) -> Option<usize> {
 /// Which convolutions [`substitute`] replaces.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Selection {
-    /// Every convolution the kernels compute (the AVX-512 backend).
+    /// Every convolution the kernels compute.
     All,
-    /// Only the depthwise kernel's degenerate cases - one output channel per input channel, or
-    /// a 1x1 kernel from one input channel - where tract's matrix products have a dimension of
-    /// one and the portable loops beat them layer by layer on an AVX2-only CPU (the modified
-    /// PilotNet's one-channel 5x5 stem 28 vs 270 us, its 1x1 expansion 59 vs 191 us;
-    /// docs/bench/s15-avx2-machine/tract-profile.md). Whole models gained little or lost with
-    /// it (session 16), so the runtime does not use it; `bench --profile` times it.
-    Portable,
+    /// Only the depthwise kernel's layers with one filter per input channel (depthwise
+    /// proper, or a 1x1 kernel from one input channel); tract keeps the 1x1 convolutions over
+    /// many channels and the dense ones. On an AVX2-only CPU tract's matrix products are as
+    /// fast as our 1x1 kernel on the detector's wide layers while our depthwise kernel is
+    /// several times faster than tract's (session 17, `bench --profile`), so the start-up race
+    /// runs this set as well as [`Selection::All`].
+    DepthwiseOnly,
 }
 
 /// What replaces one tract `Conv` node, if our kernels compute it.
@@ -411,7 +427,8 @@ mod tests {
     }
 
     #[test]
-    fn the_portable_subset_takes_only_the_degenerate_convolutions_of_the_shipped_models() {
+    fn the_depthwise_only_set_takes_only_the_one_filter_per_channel_convolutions_of_the_shipped_models(
+    ) {
         let models = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
         // (file, input, depthwise kernels expected, a convolution that must stay tract's)
         let cases = [
@@ -442,7 +459,7 @@ mod tests {
         for (file, shape, expected, kept) in cases {
             let bytes = std::fs::read(models.join(file)).expect("shipped model");
             let original = typed(&bytes, &shape);
-            let (substituted, done) = substitute(&original, Selection::Portable).expect(file);
+            let (substituted, done) = substitute(&original, Selection::DepthwiseOnly).expect(file);
             assert!(
                 done.iter()
                     .all(|r| r.kind == DEPTHWISE || r.kind == DEPTHWISE_RELU),

@@ -131,19 +131,23 @@ pub enum Optimisation {
     /// The `conv_nhwc` transform on the decluttered model, then `into_optimized`; checked against
     /// the plain plan on a test input, falling back to plain when they disagree.
     ConvNhwc,
-    /// Build both, check they agree, keep the faster one (measured at start).
+    /// Build several plans, check they agree, keep the fastest (measured at start): plain and
+    /// `conv_nhwc`, and - where our kernels run with AVX2 but are not always substituted
+    /// ([`crate::kernels::available`], not [`crate::kernels::always_substituted`]) and the
+    /// rewrites are on - plain with all our kernels and plain with our depthwise kernels only.
     Auto,
 }
 
 impl Optimisation {
     /// The default of both model processes: [`Optimisation::Plain`] where our AVX-512 kernels
-    /// run ([`crate::kernels::available`]; measured there plain + kernels is the fastest plan
-    /// for all three shipped models, and a start-up race on a busy machine can pick wrong),
-    /// [`Optimisation::Auto`] elsewhere: without the kernels the fastest plan depends on the
-    /// model (on an AVX2-only CPU channels-last won for PilotNet and the detector, plain for
-    /// the modified PilotNet; docs/bench/s15-avx2-machine/tract-profile.md).
+    /// run ([`crate::kernels::always_substituted`]; measured there plain + kernels is the
+    /// fastest plan for all three shipped models, and a start-up race on a busy machine can
+    /// pick wrong), [`Optimisation::Auto`] elsewhere: there the fastest plan depends on the
+    /// model (on an AVX2-only CPU, session 17: our kernels for both PilotNets, our depthwise
+    /// kernels with tract's 1x1 convolutions for the detector; without our kernels
+    /// channels-last for PilotNet and the detector, docs/bench/s15-avx2-machine).
     pub fn for_this_cpu() -> Self {
-        if kernels::available() {
+        if kernels::always_substituted() {
             Optimisation::Plain
         } else {
             Optimisation::Auto
@@ -156,7 +160,8 @@ impl Optimisation {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Rewrites {
     /// Our kernels ([`crate::kernels`]) where the CPU has AVX-512, else the ONNX rewrites of
-    /// [`crate::rewrite`]. The default.
+    /// [`crate::rewrite`] (and with [`Optimisation::Auto`] on an AVX2 CPU our kernels as
+    /// contenders in the race). The default.
     Apply,
     /// Only the ONNX rewrites of [`crate::rewrite`] (tract's kernels throughout).
     OnnxOnly,
@@ -357,14 +362,9 @@ impl ModelFile {
     fn rewritten(&self, original: TypedModel, rewrites: Rewrites) -> (TypedModel, Vec<Rewritten>) {
         let use_kernels = match rewrites {
             Rewrites::Skip => return (original, Vec::new()),
-            Rewrites::Apply => kernels::available(),
+            Rewrites::Apply => kernels::always_substituted(),
             Rewrites::OnnxOnly => false,
         };
-        // Without AVX-512 not even the portable subset (`kernels::Selection::Portable`) pays
-        // (session 16, an AVX2-only CPU, `bench --profile`, docs/bench/s16-avx2-machine): the
-        // detector ran 5.43 ms with it against 5.00 with the channels-last plan alone, and
-        // modified PilotNet gained 6% over the ONNX rewrites (0.494 vs 0.524 ms) - not worth a
-        // per-model rule.
         if use_kernels {
             match kernels::substitute(&original, kernels::Selection::All) {
                 Ok((_, done)) if done.is_empty() => {}
@@ -501,8 +501,17 @@ impl ModelFile {
             }));
         }
         let started = Instant::now();
-        let (typed, rewrites) = self.rewritten(typed, rewrites);
-        let (state, plan_kind) = self.optimise(typed, optimisation)?;
+        let race_kernels = optimisation == Optimisation::Auto
+            && rewrites == Rewrites::Apply
+            && kernels::available()
+            && !kernels::always_substituted();
+        let (state, plan_kind, rewrites) = if race_kernels {
+            self.race_with_kernels(typed)?
+        } else {
+            let (typed, rewrites) = self.rewritten(typed, rewrites);
+            let (state, plan_kind) = self.optimise(typed, optimisation)?;
+            (state, plan_kind, rewrites)
+        };
         tracing::info!(
             model = %self.path.display(),
             name = %self.metadata.model_name,
@@ -532,26 +541,98 @@ impl ModelFile {
         })
     }
 
+    /// [`Optimisation::Auto`] with our kernels in the race (an AVX2 CPU): tract's plain plan
+    /// of the ONNX-rewritten graph is the reference and the first champion; `conv_nhwc`, plain
+    /// with all our kernels and plain with our depthwise kernels only challenge it in turn. A
+    /// challenger must agree with the reference on a probe input (1e-4 of the output scale,
+    /// as the `conv_nhwc` check) and win an interleaved best-of-7; the loser is dropped at
+    /// once, so no more than two plans (plus the reference's outputs) are alive at a time.
+    fn race_with_kernels(
+        &self,
+        original: TypedModel,
+    ) -> Result<(TypedSimpleState, &'static str, Vec<Rewritten>), LoadError> {
+        let err = |e: TractError| self.fail(LoadErrorKind::Optimise(format!("{e:#}")));
+        let (tract_graph, onnx_rewrites) = self.rewritten(original.clone(), Rewrites::OnnxOnly);
+        let input = probe_input(&self.metadata.input.shape());
+        let mut champion = plain_plan(&tract_graph).map_err(err)?;
+        let (reference, mut champion_us) = time_runs(&mut champion, &input, 1).map_err(err)?;
+        let scale = reference.iter().fold(1.0f32, |m, v| m.max(v.abs()));
+        let mut champion_kind = "plain (raced)";
+        let mut champion_rewrites = onnx_rewrites.clone();
+        type Build<'a> = Box<dyn Fn() -> TractResult<(TypedSimpleState, Vec<Rewritten>)> + 'a>;
+        let with_kernels = |selection| -> Build<'_> {
+            let original = &original;
+            Box::new(move || {
+                let (graph, done) = kernels::substitute(original, selection)?;
+                if done.is_empty() {
+                    return Err(TractError::msg("no convolution our kernels compute"));
+                }
+                Ok((plain_plan(&graph)?, done))
+            })
+        };
+        let challengers: [(&'static str, Build<'_>); 3] = [
+            (
+                "conv_nhwc (raced, verified)",
+                Box::new(|| Ok((nhwc_plan(&tract_graph)?, onnx_rewrites.clone()))),
+            ),
+            (
+                "plain + our kernels (raced, verified)",
+                with_kernels(kernels::Selection::All),
+            ),
+            (
+                "plain + our depthwise kernels (raced, verified)",
+                with_kernels(kernels::Selection::DepthwiseOnly),
+            ),
+        ];
+        for (kind, build) in challengers {
+            let (mut challenger, rewrites) = match build() {
+                Ok(built) => built,
+                Err(e) => {
+                    tracing::debug!(model = %self.path.display(), plan = kind, error = %format!("{e:#}"), "plan left out of the race");
+                    continue;
+                }
+            };
+            let (mut best_champion, mut best_challenger) = (u64::MAX, u64::MAX);
+            let mut outputs = Vec::new();
+            for _ in 0..7 {
+                let (_, us) = time_runs(&mut champion, &input, 1).map_err(err)?;
+                best_champion = best_champion.min(us);
+                let (out, us) = time_runs(&mut challenger, &input, 1).map_err(err)?;
+                (outputs, best_challenger) = (out, best_challenger.min(us));
+            }
+            champion_us = champion_us.min(best_champion);
+            let diff = max_abs_diff(&reference, &outputs);
+            if diff.is_nan() || diff > 1e-4 * scale {
+                tracing::warn!(model = %self.path.display(), plan = kind, max_abs_diff = diff, "plan disagrees with the plain plan, left out of the race");
+                continue;
+            }
+            tracing::debug!(
+                champion = champion_kind,
+                champion_us,
+                challenger = kind,
+                challenger_us = best_challenger,
+                max_abs_diff = diff,
+                "start-up race"
+            );
+            if best_challenger < champion_us {
+                (champion, champion_kind, champion_rewrites) = (challenger, kind, rewrites);
+                champion_us = best_challenger;
+            }
+        }
+        Ok((champion, champion_kind, champion_rewrites))
+    }
+
     fn optimise(
         &self,
         typed: TypedModel,
         optimisation: Optimisation,
     ) -> Result<(TypedSimpleState, &'static str), LoadError> {
         let err = |e: TractError| self.fail(LoadErrorKind::Optimise(format!("{e:#}")));
-        let plain = || -> TractResult<TypedSimpleState> {
-            typed.clone().into_optimized()?.into_runnable()?.spawn()
-        };
+        let plain = || plain_plan(&typed);
         if optimisation == Optimisation::Plain {
             return Ok((plain().map_err(err)?, "plain"));
         }
-        let nhwc = || -> TractResult<TypedSimpleState> {
-            let mut model = typed.clone().into_decluttered()?;
-            let transform = tract_onnx::tract_core::transform::get_transform("conv_nhwc")?
-                .ok_or_else(|| TractError::msg("tract has no conv_nhwc transform"))?;
-            transform.transform(&mut model)?;
-            model.declutter()?;
-            model.into_optimized()?.into_runnable()?.spawn()
-        };
+        let nhwc = || nhwc_plan(&typed);
         let mut reference = plain().map_err(err)?;
         let mut candidate = match nhwc() {
             Ok(state) => state,
@@ -588,6 +669,21 @@ impl ModelFile {
             Ok((candidate, "conv_nhwc (verified)"))
         }
     }
+}
+
+/// tract's default plan of `typed`.
+fn plain_plan(typed: &TypedModel) -> TractResult<TypedSimpleState> {
+    typed.clone().into_optimized()?.into_runnable()?.spawn()
+}
+
+/// tract's plan of `typed` after its channels-last (`conv_nhwc`) transform.
+fn nhwc_plan(typed: &TypedModel) -> TractResult<TypedSimpleState> {
+    let mut model = typed.clone().into_decluttered()?;
+    let transform = tract_onnx::tract_core::transform::get_transform("conv_nhwc")?
+        .ok_or_else(|| TractError::msg("tract has no conv_nhwc transform"))?;
+    transform.transform(&mut model)?;
+    model.declutter()?;
+    model.into_optimized()?.into_runnable()?.spawn()
 }
 
 /// "none", or "KIND: node, node; KIND: node" for the log.
@@ -938,12 +1034,9 @@ mod tests {
         (outputs, model.rewrites().to_vec())
     }
 
-    #[test]
-    fn shipped_models_run_our_kernels_with_tracts_outputs() {
-        if !kernels::available() {
-            eprintln!("no AVX-512 on this CPU: the kernels are not substituted (checked below)");
-        }
-        let detector = Expect {
+    /// The shipped detector's outputs (192x256 input, 10,224 anchors).
+    fn detector_expectation() -> Expect {
+        Expect {
             task: Task::Detection,
             outputs: vec![
                 ExpectedOutput {
@@ -955,7 +1048,15 @@ mod tests {
                     shape: vec![1, 10224, 4],
                 },
             ],
-        };
+        }
+    }
+
+    #[test]
+    fn shipped_models_run_our_kernels_with_tracts_outputs() {
+        if !kernels::always_substituted() {
+            eprintln!("no AVX-512 on this CPU: the kernels are not substituted (checked below)");
+        }
+        let detector = detector_expectation();
         // (file, expectation, convolutions substituted with AVX-512; none without)
         for (file, expect, all) in [
             ("pilotnet.onnx", Expect::steering(), 1),
@@ -966,7 +1067,11 @@ mod tests {
             let (tracts, none) = shipped_outputs(file, &expect, Rewrites::Skip);
             assert!(none.is_empty());
             eprintln!("{file}: {done:?}");
-            let convs = if kernels::available() { all } else { 0 };
+            let convs = if kernels::always_substituted() {
+                all
+            } else {
+                0
+            };
             let kernels_used = done.iter().filter(|r| r.kind.contains("kernel")).count();
             assert_eq!(kernels_used, convs, "{file}: {done:?}");
             for (a, b) in ours.iter().zip(&tracts) {
@@ -977,6 +1082,60 @@ mod tests {
                     max_abs_diff(a, b)
                 );
             }
+        }
+    }
+
+    #[test]
+    fn the_start_up_race_keeps_a_plan_with_tracts_outputs_for_every_shipped_model() {
+        // Auto with the rewrites on: where our kernels run with AVX2 (not AVX-512), they race
+        // tract's plans; the winner, whichever it is, computes tract's outputs.
+        let raced = kernels::available() && !kernels::always_substituted();
+        for (file, expect) in [
+            ("pilotnet.onnx", Expect::steering()),
+            ("pilotnet_modified.onnx", Expect::steering()),
+            ("detector.onnx", detector_expectation()),
+        ] {
+            let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../models")
+                .join(file);
+            let file_input = ModelFile::read(&path).expect("read");
+            let input = probe_input(&file_input.metadata().input.shape());
+            let values = input
+                .try_as_plain_ram()
+                .and_then(|v| v.as_slice::<f32>().map(<[f32]>::to_vec))
+                .expect("probe");
+            let mut outputs = Vec::new();
+            for (optimisation, rewrites) in [
+                (Optimisation::Auto, Rewrites::Apply),
+                (Optimisation::Plain, Rewrites::Skip),
+            ] {
+                let mut model = ModelFile::read(&path)
+                    .and_then(|f| f.into_model_with(&expect, optimisation, rewrites))
+                    .expect("load");
+                if optimisation == Optimisation::Auto {
+                    let kind = model.plan_kind();
+                    assert_eq!(kind.contains("raced"), raced, "{file}: {kind}");
+                    let kernel_nodes = model
+                        .rewrites()
+                        .iter()
+                        .filter(|r| r.kind.contains("kernel"))
+                        .count();
+                    assert_eq!(kind.contains("kernels"), kernel_nodes > 0, "{file}: {kind}");
+                }
+                model.fill_input(|x| x.copy_from_slice(&values)).unwrap();
+                model.run().unwrap();
+                outputs.push(
+                    (0..expect.outputs.len())
+                        .flat_map(|i| model.output(i).to_vec())
+                        .collect::<Vec<f32>>(),
+                );
+            }
+            let scale = outputs[1].iter().fold(1.0f32, |m, v| m.max(v.abs()));
+            let diff = max_abs_diff(&outputs[0], &outputs[1]);
+            assert!(
+                diff <= 1e-4 * scale,
+                "{file}: max |diff| {diff}, scale {scale}"
+            );
         }
     }
 

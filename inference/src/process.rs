@@ -29,14 +29,15 @@ pub struct LoopArgs {
 /// `--plan`: how tract optimises the plan.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Plan {
-    /// Plain where our AVX-512 kernels run, auto elsewhere.
+    /// Plain with our kernels where the CPU has AVX-512, auto elsewhere.
     // = crate::Optimisation::for_this_cpu
     ByCpu,
     /// tract's default optimisation.
     Plain,
     /// Channels-last convolutions, checked against plain at start.
     Nhwc,
-    /// Build plain and nhwc, check they agree, keep the faster in a short race at start.
+    /// Build plain and nhwc (and, with AVX2 but no AVX-512, plain with our kernels and with our
+    /// depthwise kernels only), check they agree, keep the fastest in a short race at start.
     Auto,
 }
 
@@ -179,9 +180,9 @@ mod tests {
     use crate::Optimisation;
 
     #[test]
-    fn the_default_plan_is_plain_only_where_our_kernels_run() {
+    fn the_default_plan_is_plain_only_where_our_avx512_kernels_run() {
         let by_cpu = Optimisation::from(Plan::ByCpu);
-        if crate::kernels::available() {
+        if crate::kernels::always_substituted() {
             assert_eq!(by_cpu, Optimisation::Plain);
         } else {
             assert_eq!(by_cpu, Optimisation::Auto);

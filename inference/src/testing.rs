@@ -158,10 +158,13 @@ impl Binary {
         );
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(stdout.contains("p99"), "{name}: {stdout}");
-        // The default plan (`--plan by-cpu`): plain where our kernels run, else the start-up
-        // race between plain and conv_nhwc, whose outcome names both.
-        if crate::kernels::available() {
+        // The default plan (`--plan by-cpu`): plain where our AVX-512 kernels run; with AVX2
+        // the start-up race of tract's plans and ours, whose winner says so; else the race
+        // between plain and conv_nhwc, whose outcome names both.
+        if crate::kernels::always_substituted() {
             assert!(stdout.contains("(plain)"), "{name}: {stdout}");
+        } else if crate::kernels::available() {
+            assert!(stdout.contains("(raced"), "{name}: {stdout}");
         } else {
             assert!(stdout.contains("conv_nhwc"), "{name}: {stdout}");
         }

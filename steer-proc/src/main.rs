@@ -32,9 +32,11 @@ struct Args {
     #[arg(long, default_value = DEFAULT_MODEL, env = "DUALDRIVE_STEER_MODEL")]
     model: PathBuf,
 
-    /// How tract optimises the plan: by-cpu (plain where our AVX-512 kernels run, auto
-    /// elsewhere), plain (tract's default), nhwc (channels-last convolutions, checked against
-    /// plain at start) or auto (build both, keep the faster in a short race at start).
+    /// How tract optimises the plan: by-cpu (plain with our kernels where the CPU has AVX-512,
+    /// auto elsewhere), plain (tract's default), nhwc (channels-last convolutions, checked
+    /// against plain at start) or auto (build tract's plain and nhwc plans - with AVX2 also
+    /// plain with our kernels, all or depthwise only - and keep the fastest in a short race at
+    /// start; the log's "model loaded" line names the winner).
     #[arg(long, value_enum, default_value_t = Plan::ByCpu)]
     plan: Plan,
 

@@ -39,22 +39,35 @@ class PilotNet(nn.Module):
 
 
 class SeparableConv2d(nn.Sequential):
-    """Keras SeparableConv2D: depthwise k x k (no bias) then pointwise 1x1 (with bias), 'same'."""
+    """Keras SeparableConv2D: depthwise k x k (no bias) then pointwise 1x1 (with bias), 'same'.
 
-    def __init__(self, cin: int, cout: int, k: int, stride: int) -> None:
+    ``depth_multiplier`` is Keras' argument of the same name (depthwise filters per input channel);
+    the paper's layers all use 1.
+    """
+
+    def __init__(self, cin: int, cout: int, k: int, stride: int,
+                 depth_multiplier: int = 1) -> None:
+        mid = cin * depth_multiplier
         super().__init__(
-            nn.Conv2d(cin, cin, k, stride=stride, padding=k // 2, groups=cin, bias=False),
-            nn.Conv2d(cin, cout, 1, bias=True),
+            nn.Conv2d(cin, mid, k, stride=stride, padding=k // 2, groups=cin, bias=False),
+            nn.Conv2d(mid, cout, 1, bias=True),
         )
 
 
 class PilotNetModified(nn.Module):
-    """The paper's modified PilotNet: separable convs + 1x1 bottlenecks (303,180 parameters)."""
+    """The paper's modified PilotNet: separable convs + 1x1 bottlenecks (303,180 parameters).
 
-    def __init__(self) -> None:
+    ``stem_filters`` > 1 is an ablation, not the paper's network: the first SeparableConv2D gets
+    that many 5x5 filters on the one-channel frame (Keras' depth_multiplier) instead of one. With
+    one filter the first layer is rank one - its 24 channels are all functions of a single filtered
+    60x80 image - and the ablation measures what that costs (4 filters: +147 parameters).
+    """
+
+    def __init__(self, stem_filters: int = 1) -> None:
         super().__init__()
+        self.stem_filters = stem_filters
         self.features = nn.Sequential(
-            SeparableConv2d(1, 24, 5, 2), nn.ReLU(inplace=True),
+            SeparableConv2d(1, 24, 5, 2, depth_multiplier=stem_filters), nn.ReLU(inplace=True),
             nn.Conv2d(24, 12, 1), nn.ReLU(inplace=True),
             SeparableConv2d(12, 48, 5, 2), nn.ReLU(inplace=True),
             SeparableConv2d(48, 36, 5, 2), nn.ReLU(inplace=True),
@@ -74,7 +87,44 @@ class PilotNetModified(nn.Module):
         return self.head(self.features(x))
 
 
-STEERING_MODELS = {"pilotnet": PilotNet, "pilotnet_modified": PilotNetModified}
+class PilotNetModifiedStem4(PilotNetModified):
+    """Ablation (not shipped, not the paper's): the modified PilotNet with 4 stem filters."""
+
+    def __init__(self) -> None:
+        super().__init__(stem_filters=4)
+
+
+STEERING_MODELS = {"pilotnet": PilotNet, "pilotnet_modified": PilotNetModified,
+                   "pilotnet_modified_stem4": PilotNetModifiedStem4}
+
+#: Ablations widen a paper network; --init from the paper network's file goes through widen_from.
+ABLATION_OF = {"pilotnet_modified_stem4": "pilotnet_modified"}
+
+
+def widen_from(paper: PilotNetModified, wide: PilotNetModified) -> PilotNetModified:
+    """``wide`` computing the same function as ``paper``, with its extra stem filters ready to learn.
+
+    Every layer is copied; the stem's first filter is the paper network's, filter k is that filter
+    turned k x 90 degrees (the same energy, other orientations), and the pointwise weights of the
+    new filters are zero, so the output is unchanged until training moves them.
+    """
+    if paper.stem_filters != 1:
+        raise ValueError(f"widen_from: expected the paper's one-filter stem, found "
+                         f"{paper.stem_filters} filters")
+    src = paper.state_dict()
+    dst = wide.state_dict()
+    for key, value in src.items():
+        if dst[key].shape == value.shape:
+            dst[key] = value.clone()
+    depthwise = "features.0.0.weight"   # [filters, 1, 5, 5]
+    pointwise = "features.0.1.weight"   # [24, filters, 1, 1]
+    base = src[depthwise][0, 0]
+    for k in range(wide.stem_filters):
+        dst[depthwise][k, 0] = torch.rot90(base, k % 4)
+    dst[pointwise].zero_()
+    dst[pointwise][:, 0] = src[pointwise][:, 0]
+    wide.load_state_dict(dst)
+    return wide
 
 
 def init_weights(model: nn.Module, bias: float = 0.01) -> nn.Module:

@@ -21,7 +21,8 @@ import torch.nn.functional as F
 
 from . import data as D
 from .errors import CheckpointError, DualdriveError
-from .models import STEERING_MODELS, build_steering_model, count_parameters
+from .models import (ABLATION_OF, STEERING_MODELS, build_steering_model, count_parameters,
+                     widen_from)
 from .reparam import BatchNormTrainer
 from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
                         plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
@@ -116,7 +117,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def load_steering_weights(model: torch.nn.Module, path: Path, model_name: str) -> None:
-    """Weights of ``model_name`` from a best.pt / last.pt or a shipped .onnx file."""
+    """Weights of ``model_name`` from a best.pt / last.pt or a shipped .onnx file.
+
+    An ablation (``ABLATION_OF``) also starts from its paper network's file: widened, same function.
+    """
+    paper_name = ABLATION_OF.get(model_name)
+    if paper_name is not None and (path.suffix == ".onnx" or load_checkpoint(
+            path, kind="steering").get("model_name") == paper_name):
+        paper = build_steering_model(paper_name)
+        load_steering_weights(paper, path, paper_name)
+        widen_from(paper, model)
+        log.info("--init: %s widened from %s's weights (the same function)", model_name,
+                 paper_name)
+        return
     if path.suffix == ".onnx":
         from .onnx_init import load_onnx_weights
 

@@ -52,3 +52,32 @@ def test_detector_outputs_match_anchor_count():
     assert cls.shape == (1, a, 3) and reg.shape == (1, a, 4)
     assert a == sum(h * w * n for (h, w), n in zip(m.anchor_spec.feature_maps,
                                                   m.anchor_spec.anchors_per_location()))
+
+
+def test_the_stem_ablation_adds_three_filters_and_starts_as_the_paper_network():
+    from dualdrive_training.models import PilotNetModifiedStem4, widen_from
+
+    torch.manual_seed(1)
+    paper = PilotNetModified().eval()
+    wide = PilotNetModifiedStem4().eval()
+    assert count_parameters(wide) == 303_180 + 3 * 25 + 3 * 24  # 3 filters + their pointwise
+    assert tuple(wide.features[0][0].weight.shape) == (4, 1, 5, 5)
+    widen_from(paper, wide)
+    x = torch.randn(3, 1, 120, 160)
+    assert torch.allclose(paper(x), wide(x), atol=1e-6)
+    # the new filters are not copies of the first one (they must see something else)
+    filters = wide.features[0][0].weight[:, 0]
+    assert all(not torch.allclose(filters[0], filters[k]) for k in range(1, 4))
+    # ... and they take part once their pointwise weights move
+    with torch.no_grad():
+        wide.features[0][1].weight[:, 1:] += 0.1
+    assert not torch.allclose(paper.features[:2](x), wide.features[:2](x), atol=1e-3)
+
+
+def test_widening_needs_the_papers_one_filter_stem():
+    import pytest
+
+    from dualdrive_training.models import PilotNetModifiedStem4, widen_from
+
+    with pytest.raises(ValueError, match="expected the paper's one-filter stem, found 4"):
+        widen_from(PilotNetModifiedStem4(), PilotNetModifiedStem4())

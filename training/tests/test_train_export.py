@@ -267,3 +267,19 @@ def test_oversample_condition_repeats_only_the_named_road(tiny_dataset, tmp_path
             train_steering.main(common + ["--out", str(tmp_path / "bad"),
                                           "--oversample-condition", bad])
         assert "expected PREFIX=N" in capsys.readouterr().err
+
+
+def test_the_stem_ablation_starts_from_a_paper_network_checkpoint(tiny_dataset, tmp_path):
+    common = ["--data", str(tiny_dataset), "--epochs", "1", "--batch-size", "32",
+              "--max-steps-per-epoch", "1", "--no-progress"]
+    paper = tmp_path / "paper"
+    assert train_steering.main(common + ["--model", "pilotnet_modified", "--out", str(paper)]) == 0
+    wide = tmp_path / "wide"
+    assert train_steering.main(common + ["--model", "pilotnet_modified_stem4", "--out", str(wide),
+                                         "--init", str(paper / "best.pt"), "--lr", "0"]) == 0
+    assert "widened from pilotnet_modified's weights" in (wide / "train.log").read_text()
+    m_paper = json.loads((paper / "metrics.json").read_text())
+    m_wide = json.loads((wide / "metrics.json").read_text())
+    assert m_wide["parameters"] == 303_327
+    # lr 0: the widened network is the paper network's function, so it scores the same
+    assert m_wide["test"]["mse"] == pytest.approx(m_paper["test"]["mse"], rel=1e-4)
