@@ -143,9 +143,9 @@ impl Optimisation {
     /// run ([`crate::kernels::always_substituted`]; measured there plain + kernels is the
     /// fastest plan for all three shipped models, and a start-up race on a busy machine can
     /// pick wrong), [`Optimisation::Auto`] elsewhere: there the fastest plan depends on the
-    /// model (on an AVX2-only CPU, session 17: our kernels for both PilotNets, our depthwise
-    /// kernels with tract's 1x1 convolutions for the detector; without our kernels
-    /// channels-last for PilotNet and the detector, docs/bench/s15-avx2-machine).
+    /// model and the load (on an AVX2-only CPU, sessions 17-18: our kernels for modified
+    /// PilotNet and the detector, our kernels or plain for PilotNet - within noise; without
+    /// our kernels channels-last for PilotNet and the detector, docs/bench/s15-avx2-machine).
     pub fn for_this_cpu() -> Self {
         if kernels::always_substituted() {
             Optimisation::Plain

@@ -16,11 +16,17 @@ fn fixture(name: &str) -> Vec<f32> {
     read_f32_file(&path).unwrap_or_else(|e| panic!("fixture {}: {e}", path.display()))
 }
 
-/// Runs `model` on its stored input under every plan and returns the worst error per output.
+/// Runs `model` on its stored input under every plan - `Auto` included: on an AVX2-only CPU it
+/// is the runtime's default and its winner may be a plan with our kernels - and asserts the
+/// worst error per output.
 fn check(model_name: &str, expect: &Expect, outputs: &[&str]) {
     let path = models_dir().join(format!("{model_name}.onnx"));
     let input = fixture(&format!("{model_name}.input.f32"));
-    for plan in [Optimisation::Plain, Optimisation::ConvNhwc] {
+    for plan in [
+        Optimisation::Plain,
+        Optimisation::ConvNhwc,
+        Optimisation::Auto,
+    ] {
         let mut model = Model::load(&path, expect, plan).unwrap_or_else(|e| panic!("{e}"));
         model
             .fill_input(|x| {
