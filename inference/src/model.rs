@@ -510,6 +510,12 @@ impl ModelFile {
         } else {
             let (typed, rewrites) = self.rewritten(typed, rewrites);
             let (state, plan_kind) = self.optimise(typed, optimisation)?;
+            // AVX-512: our kernels are in every plan (no race), so the name says so too.
+            let plan_kind = if rewrites.iter().any(|r| r.kind.contains("kernel")) {
+                named_with_kernels(plan_kind)
+            } else {
+                plan_kind
+            };
             (state, plan_kind, rewrites)
         };
         tracing::info!(
@@ -672,6 +678,16 @@ impl ModelFile {
 }
 
 /// tract's default plan of `typed`.
+/// A plan's name ([`ModelFile::optimise`]'s) when our kernels were substituted into its graph.
+fn named_with_kernels(kind: &'static str) -> &'static str {
+    match kind {
+        "plain" => "plain + our kernels",
+        "plain (faster than conv_nhwc)" => "plain + our kernels (faster than conv_nhwc)",
+        "conv_nhwc (verified)" => "conv_nhwc + our kernels (verified)",
+        other => other,
+    }
+}
+
 fn plain_plan(typed: &TypedModel) -> TractResult<TypedSimpleState> {
     typed.clone().into_optimized()?.into_runnable()?.spawn()
 }
@@ -1082,6 +1098,22 @@ mod tests {
                     max_abs_diff(a, b)
                 );
             }
+        }
+    }
+
+    #[test]
+    fn every_plan_name_says_when_our_kernels_are_in_it() {
+        for kind in [
+            "plain",
+            "plain (faster than conv_nhwc)",
+            "conv_nhwc (verified)",
+        ] {
+            let named = named_with_kernels(kind);
+            assert!(named.contains("kernels"), "{kind} -> {named}");
+            assert!(
+                named.starts_with(kind.split(' ').next().unwrap()),
+                "{kind} -> {named}"
+            );
         }
     }
 

@@ -158,11 +158,11 @@ impl Binary {
         );
         let stdout = String::from_utf8_lossy(&out.stdout);
         assert!(stdout.contains("p99"), "{name}: {stdout}");
-        // The default plan (`--plan by-cpu`): plain where our AVX-512 kernels run; with AVX2
+        // The default plan (`--plan by-cpu`): plain with our kernels where they run on AVX-512; with AVX2
         // the start-up race of tract's plans and ours, whose winner says so; else the race
         // between plain and conv_nhwc, whose outcome names both.
         if crate::kernels::always_substituted() {
-            assert!(stdout.contains("(plain)"), "{name}: {stdout}");
+            assert!(stdout.contains("(plain + our kernels)"), "{name}: {stdout}");
         } else if crate::kernels::available() {
             assert!(stdout.contains("(raced"), "{name}: {stdout}");
         } else {
