@@ -194,8 +194,10 @@ def load_dataset(root: str | os.PathLike, *, width: int = 160, height: int = 120
     key = content[:16]
     cache = Path(cache_dir) / f"frames-{key}-{width}x{height}.npy" if cache_dir else None
     if cache is not None and cache.is_file():
-        arr = np.load(cache, mmap_mode=None)
-        log.info("loaded %d frames from cache %s", len(arr), cache)
+        # Copy-on-write map: the frames stay in the page cache, which parallel runs on the same
+        # data share, instead of a private copy per process (two runs used to need 2 x 10 GB).
+        arr = np.load(cache, mmap_mode="c")
+        log.info("mapped %d frames from cache %s", len(arr), cache)
     else:
         arr = np.empty((len(rows), 1, height, width), dtype=np.uint8)
         it = range(len(rows))

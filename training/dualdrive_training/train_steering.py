@@ -13,6 +13,7 @@ import copy
 import json
 import logging
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ import torch.nn.functional as F
 
 from . import data as D
 from .errors import CheckpointError, DualdriveError
+from .hints import DenseHint, capture_output, first_dense
 from .models import (ABLATION_OF, STEERING_MODELS, build_steering_model, count_parameters,
                      widen_from)
 from .reparam import BatchNormTrainer
@@ -28,6 +30,9 @@ from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load
                         plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
 
 log = logging.getLogger("dualdrive.train_steering")
+#: Frames the hint adapter is least-squares fitted on before training (--hint-weight).
+HINT_FIT_FRAMES = 3000
+
 FIELDS = ["epoch", "train_loss", "val_mse", "val_mae", "lr", "epoch_s", "elapsed_s", "samples"]
 
 
@@ -93,6 +98,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "augmented input, weighted by --distill-weight")
     p.add_argument("--distill-weight", type=float, default=0.5,
                    help="with --teacher: loss = (1 - w) * MSE(label) + w * MSE(teacher)")
+    p.add_argument("--hint-weight", type=float, default=0.0,
+                   help="with --teacher: also add this weight x the hint loss - how far a linear "
+                        "map of the student's first dense layer (pre-activations) is from the "
+                        "teacher's, relative to the teacher's mean square (1.0 = carries nothing "
+                        "of it); the map is trained with the student and not exported (0 = off)")
     p.add_argument("--ema-decay", type=float, default=0.0,
                    help="keep an exponential moving average of the weights with this decay per "
                         "step (e.g. 0.999; 0 = off); validation, best.pt and the export use it")
@@ -137,6 +147,38 @@ def load_steering_weights(model: torch.nn.Module, path: Path, model_name: str) -
     else:
         model.load_state_dict(load_checkpoint(path, kind="steering",
                                               model_name=model_name)["model"])
+
+
+def _hint(args, model: torch.nn.Module, teacher: torch.nn.Module | None,
+          ds: D.SteeringDataset, tr_epoch: np.ndarray) -> DenseHint | None:
+    """The hint adapter for --hint-weight, least-squares fitted on a few training batches."""
+    if args.hint_weight == 0.0:
+        return None
+    if teacher is None:
+        raise DualdriveError("--hint-weight: needs --teacher (the units to match are the "
+                             "teacher's)")
+    if not args.hint_weight > 0.0:
+        raise DualdriveError(f"--hint-weight: expected a value >= 0, found {args.hint_weight}")
+    if args.train_batchnorm:
+        raise DualdriveError("--hint-weight: not supported with --train-batchnorm")
+    hint = DenseHint(model, teacher)
+    gen = torch.Generator().manual_seed(args.seed * 1000 + 700)
+    pick = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)[:HINT_FIT_FRAMES]]
+    s_units, t_units = [], []
+    with torch.no_grad():
+        for chunk in pick.split(args.batch_size):
+            x = ((ds.images[chunk].float().div_(255.0) - D.STEERING_MEAN) / D.STEERING_STD
+                 ).contiguous(memory_format=torch.channels_last)
+            with capture_output(first_dense(model)) as su, \
+                    capture_output(first_dense(teacher)) as tu:
+                model(x)
+                teacher(x)
+            s_units.append(su.value)
+            t_units.append(tu.value)
+    left = hint.fit(torch.cat(s_units), torch.cat(t_units))
+    log.info("--hint-weight %g: adapter fitted on %d frames, relative hint loss at the start "
+             "%.4f", args.hint_weight, len(pick), left)
+    return hint
 
 
 def load_teacher(path: Path) -> torch.nn.Module:
@@ -298,13 +340,18 @@ def _batchnorm_model(plain: torch.nn.Module, args, ds, tr_epoch: np.ndarray) -> 
     return model
 
 
-def _check_resume_batchnorm(path: Path, args) -> None:
+def _check_resume_flags(path: Path, args) -> None:
     ck = load_checkpoint(path, kind="steering", model_name=args.model)
     had = bool(ck.get("train_batchnorm", False))
     if had != bool(args.train_batchnorm):
         raise CheckpointError(
             f"{path}: the run was trained {'with' if had else 'without'} --train-batchnorm; "
             f"resume it {'with' if had else 'without'} the flag")
+    had_hint = "hint_adapter" in ck
+    if had_hint != (args.hint_weight != 0.0):
+        raise CheckpointError(
+            f"{path}: the run was trained {'with' if had_hint else 'without'} --hint-weight; "
+            f"resume it {'with' if had_hint else 'without'} the flag")
 
 
 def train(args: argparse.Namespace) -> dict:
@@ -326,6 +373,7 @@ def train(args: argparse.Namespace) -> dict:
                                  show_progress=not args.no_progress, target=target)
                   for p in args.extra_train]
         ds, extra_idx = D.with_training_only(ds, extras)
+        del extras  # the parts' frames now live in ds.images; keep one copy, not two
         tr = np.concatenate([tr, extra_idx])
         log.info("--extra-train: %d frames from %s join the training set", len(extra_idx),
                  ", ".join(str(p) for p in args.extra_train))
@@ -345,23 +393,28 @@ def train(args: argparse.Namespace) -> dict:
         log.info("--init: weights from %s", args.init)
     if args.train_batchnorm:
         model = _batchnorm_model(model, args, ds, tr_epoch)
-    opt = torch.optim.Adam(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
-    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
-    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     teacher = load_teacher(args.teacher) if args.teacher is not None else None
     if teacher is not None and not 0.0 <= args.distill_weight <= 1.0:
         raise DualdriveError(f"--distill-weight: expected a value in [0, 1], found "
                              f"{args.distill_weight}")
+    hint = _hint(args, model, teacher, ds, tr_epoch)
+    opt = torch.optim.Adam(list(model.parameters())
+                           + (list(hint.parameters()) if hint is not None else []),
+                           lr=args.lr, weight_decay=args.weight_decay)
+    steps_per_epoch, sched = Schedule.for_run(args, len(tr_epoch))
+    start_epoch, step, best, bad, elapsed0 = 1, 0, float("inf"), 0, 0.0
     if not 0.0 <= args.ema_decay < 1.0:
         raise DualdriveError(f"--ema-decay: expected a value in [0, 1), found {args.ema_decay}")
     ema = WeightAverage(model, args.ema_decay) if args.ema_decay > 0 else None
     if args.resume:
-        _check_resume_batchnorm(out / "last.pt", args)
+        _check_resume_flags(out / "last.pt", args)
         ck, start_epoch, step, best, bad, elapsed0 = resume_checkpoint(
             out / "last.pt", model, opt, kind="steering", model_name=args.model)
         torch.set_rng_state(ck["torch_rng"])
         if ema is not None and "ema" in ck:
             ema.model.load_state_dict(ck["ema"])
+        if hint is not None:
+            hint.load_state_dict(ck["hint_adapter"])
         log.info("resumed from %s at epoch %d (best val mse %.5f)", out / "last.pt",
                  start_epoch, best)
     csvlog = CsvLog(out / "log.csv", FIELDS, resume=args.resume)
@@ -378,7 +431,7 @@ def train(args: argparse.Namespace) -> dict:
         perm = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)]
         it = batches(steps_per_epoch, f"{args.model} epoch {epoch}",
                      no_progress=args.no_progress)
-        tot, n = 0.0, 0
+        tot, n, hint_tot = 0.0, 0, 0.0
         for b in it:
             idx = perm[b * args.batch_size:(b + 1) * args.batch_size]
             x01 = ds.images[idx].float().div_(255.0)
@@ -388,13 +441,19 @@ def train(args: argparse.Namespace) -> dict:
             lr = sched.lr(sched.progress(step, timer.elapsed()))
             set_lr(opt, lr)
             opt.zero_grad(set_to_none=True)
-            pred = model(x).view(-1)
+            with capture_output(first_dense(model)) if hint is not None else nullcontext() as su:
+                pred = model(x).view(-1)
             loss = F.mse_loss(pred, y)
             if teacher is not None:
-                with torch.no_grad():
+                with torch.no_grad(), (capture_output(first_dense(teacher))
+                                       if hint is not None else nullcontext()) as tu:
                     soft = teacher(x).view(-1)
                 w = args.distill_weight
                 loss = (1.0 - w) * loss + w * F.mse_loss(pred, soft)
+                if hint is not None:
+                    hint_loss = hint.loss(su.value, tu.value)
+                    hint_tot += float(hint_loss) * len(idx)
+                    loss = loss + args.hint_weight * hint_loss
             loss.backward()
             opt.step()
             if ema is not None:
@@ -424,8 +483,9 @@ def train(args: argparse.Namespace) -> dict:
         row = {"epoch": epoch, "train_loss": train_loss, "val_mse": val_mse, "val_mae": val_mae,
                "lr": lr, "epoch_s": t_ep.elapsed(), "elapsed_s": timer.elapsed(), "samples": n}
         csvlog.append(row)
-        log.info("epoch %d: train %.5f val mse %.5f mae %.4f lr %.2e (%.0f s)", epoch,
-                 train_loss, val_mse, val_mae, lr, row["epoch_s"])
+        log.info("epoch %d: train %.5f val mse %.5f mae %.4f lr %.2e (%.0f s)%s", epoch,
+                 train_loss, val_mse, val_mae, lr, row["epoch_s"],
+                 f" hint {hint_tot / max(1, n):.4f}" if hint is not None else "")
         score = val_mae if args.select_by == "val_mae" and len(va) else val_mse
         best, bad = checkpoint_epoch(out, score, best, bad, kind="steering",
                                      model_name=args.model, model=model, opt=opt, epoch=epoch,
@@ -434,6 +494,8 @@ def train(args: argparse.Namespace) -> dict:
                                                  "selected_by": args.select_by},
                                      last_extra={"torch_rng": torch.get_rng_state(),
                                                  "train_batchnorm": args.train_batchnorm,
+                                                 **({"hint_adapter": hint.state_dict()}
+                                                    if hint is not None else {}),
                                                  **({"ema": ema.model.state_dict()}
                                                     if ema is not None else {})},
                                      scored_model=scored)

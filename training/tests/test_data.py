@@ -1,5 +1,6 @@
 import csv
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +20,23 @@ def test_loads_tiny_dataset_into_uint8_tensor(tiny_dataset, tmp_path):
     again = D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)  # from cache
     assert torch.equal(again.images, ds.images)
     assert len(ds.labels_sha256) == 64
+
+
+def test_cached_frames_are_mapped_copy_on_write(tiny_dataset, tmp_path):
+    # Parallel runs share the cache's pages; a write through one run's tensor must stay private
+    # (the cache on disk is what every later run loads).
+    D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)
+    (cache,) = tmp_path.glob("frames-*.npy")
+    on_disk = cache.read_bytes()
+    mapped = D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)
+    maps = Path("/proc/self/maps")
+    if maps.is_file():  # Linux: the cache file itself is mapped, not read into a private copy
+        assert str(cache.resolve()) in maps.read_text()
+    mapped.images[0].fill_(7)
+    assert int(mapped.images[0].float().mean()) == 7
+    assert cache.read_bytes() == on_disk
+    fresh = D.load_dataset(tiny_dataset, cache_dir=tmp_path, show_progress=False)
+    assert not torch.equal(fresh.images[0], mapped.images[0])
 
 
 def test_rerendered_frames_with_identical_labels_miss_the_cache(tiny_dataset, tmp_path):
