@@ -103,6 +103,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "map of the student's first dense layer (pre-activations) is from the "
                         "teacher's, relative to the teacher's mean square (1.0 = carries nothing "
                         "of it); the map is trained with the student and not exported (0 = off)")
+    p.add_argument("--hint-until", type=float, default=None,
+                   help="with --hint-weight: the hint's weight falls linearly from --hint-weight at "
+                        "the start to 0 at this fraction of the schedule (0-1], and stays 0 after: "
+                        "the hint shapes the trunk early, the annealing tunes the steering alone "
+                        "(default: the same weight throughout)")
     p.add_argument("--ema-decay", type=float, default=0.0,
                    help="keep an exponential moving average of the weights with this decay per "
                         "step (e.g. 0.999; 0 = off); validation, best.pt and the export use it")
@@ -149,10 +154,19 @@ def load_steering_weights(model: torch.nn.Module, path: Path, model_name: str) -
                                               model_name=model_name)["model"])
 
 
+def hint_weight_at(weight: float, until: float | None, progress: float) -> float:
+    """The hint's weight at this point of the schedule (``--hint-until``)."""
+    if until is None:
+        return weight
+    return weight * max(0.0, 1.0 - progress / until)
+
+
 def _hint(args, model: torch.nn.Module, teacher: torch.nn.Module | None,
           ds: D.SteeringDataset, tr_epoch: np.ndarray) -> DenseHint | None:
     """The hint adapter for --hint-weight, least-squares fitted on a few training batches."""
     if args.hint_weight == 0.0:
+        if args.hint_until is not None:
+            raise DualdriveError("--hint-until: needs --hint-weight")
         return None
     if teacher is None:
         raise DualdriveError("--hint-weight: needs --teacher (the units to match are the "
@@ -161,6 +175,9 @@ def _hint(args, model: torch.nn.Module, teacher: torch.nn.Module | None,
         raise DualdriveError(f"--hint-weight: expected a value >= 0, found {args.hint_weight}")
     if args.train_batchnorm:
         raise DualdriveError("--hint-weight: not supported with --train-batchnorm")
+    if args.hint_until is not None and not 0.0 < args.hint_until <= 1.0:
+        raise DualdriveError(f"--hint-until: expected a fraction of the schedule in (0, 1], "
+                             f"found {args.hint_until}")
     hint = DenseHint(model, teacher)
     gen = torch.Generator().manual_seed(args.seed * 1000 + 700)
     pick = torch.from_numpy(tr_epoch)[torch.randperm(len(tr_epoch), generator=gen)[:HINT_FIT_FRAMES]]
@@ -438,7 +455,8 @@ def train(args: argparse.Namespace) -> dict:
             x01, y = D.augment_steering(x01, y_all[idx], p=args.aug_prob, generator=gen)
             x = ((x01 - D.STEERING_MEAN) / D.STEERING_STD).contiguous(
                 memory_format=torch.channels_last)
-            lr = sched.lr(sched.progress(step, timer.elapsed()))
+            progress = sched.progress(step, timer.elapsed())
+            lr = sched.lr(progress)
             set_lr(opt, lr)
             opt.zero_grad(set_to_none=True)
             with capture_output(first_dense(model)) if hint is not None else nullcontext() as su:
@@ -453,7 +471,8 @@ def train(args: argparse.Namespace) -> dict:
                 if hint is not None:
                     hint_loss = hint.loss(su.value, tu.value)
                     hint_tot += float(hint_loss) * len(idx)
-                    loss = loss + args.hint_weight * hint_loss
+                    loss = loss + hint_weight_at(args.hint_weight, args.hint_until,
+                                                 progress) * hint_loss
             loss.backward()
             opt.step()
             if ema is not None:

@@ -89,6 +89,16 @@ def test_training_with_hints_exports_the_plain_network_and_resumes(tiny_dataset,
     assert "trained with --hint-weight; resume it with the flag" in capsys.readouterr().err
 
 
+def test_hint_weight_falls_linearly_to_zero_at_hint_until():
+    at = train_steering.hint_weight_at
+    assert [at(0.2, None, p) for p in (0.0, 0.5, 1.0)] == [0.2, 0.2, 0.2]
+    assert at(0.2, 0.5, 0.0) == pytest.approx(0.2)
+    assert at(0.2, 0.5, 0.25) == pytest.approx(0.1)
+    assert at(0.2, 0.5, 0.5) == 0.0
+    assert at(0.2, 0.5, 0.9) == 0.0  # stays off: never negative
+    assert at(0.2, 1.0, 1.0) == 0.0
+
+
 def test_hint_options_are_checked(tiny_dataset, tmp_path, capsys):
     common = ["--data", str(tiny_dataset), "--model", "pilotnet_modified", "--epochs", "1",
               "--no-progress", "--out", str(tmp_path / "r")]
@@ -97,3 +107,10 @@ def test_hint_options_are_checked(tiny_dataset, tmp_path, capsys):
     assert train_steering.main(common + ["--teacher", str(MODELS / "pilotnet.onnx"),
                                          "--hint-weight", "-1"]) == 2
     assert "--hint-weight: expected a value >= 0, found -1" in capsys.readouterr().err
+    for bad in ("0", "1.5"):
+        assert train_steering.main(common + ["--teacher", str(MODELS / "pilotnet.onnx"),
+                                             "--hint-weight", "0.1", "--hint-until", bad]) == 2
+        assert f"--hint-until: expected a fraction of the schedule in (0, 1], found {float(bad)}" \
+            in capsys.readouterr().err
+    assert train_steering.main(common + ["--hint-until", "0.5"]) == 2
+    assert "--hint-until: needs --hint-weight" in capsys.readouterr().err
