@@ -26,6 +26,7 @@ from .hints import DenseHint, capture_output, first_dense
 from .models import (ABLATION_OF, STEERING_MODELS, build_steering_model, count_parameters,
                      widen_from)
 from .reparam import BatchNormTrainer
+from .revive import ReviveError, copy_touched, reset_optimizer_state, revive_dead_units
 from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
                         plot_curves, resume_checkpoint, run_cli, set_lr, start_run)
 
@@ -98,6 +99,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "augmented input, weighted by --distill-weight")
     p.add_argument("--distill-weight", type=float, default=0.5,
                    help="with --teacher: loss = (1 - w) * MSE(label) + w * MSE(teacher)")
+    p.add_argument("--teacher-flip-average", action="store_true",
+                   help="with --teacher: the soft label is the teacher's mean of its answer on the "
+                        "frame and the negated answer on the mirrored frame - a mirror-symmetric "
+                        "teacher, on our test drives 12%% lower MSE than the plain one (session 24); "
+                        "costs a second teacher pass per step")
     p.add_argument("--hint-weight", type=float, default=0.0,
                    help="with --teacher: also add this weight x the hint loss - how far a linear "
                         "map of the student's first dense layer (pre-activations) is from the "
@@ -111,6 +117,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ema-decay", type=float, default=0.0,
                    help="keep an exponential moving average of the weights with this decay per "
                         "step (e.g. 0.999; 0 = off); validation, best.pt and the export use it")
+    p.add_argument("--revive-dead", action="store_true",
+                   help="before training, give every ReLU unit that never fires on a sample of "
+                        "training frames new incoming weights (firing on half the sample) and "
+                        "zero outgoing weights: the same function, but the unit learns again "
+                        "(dead units get no gradient; revive.py)")
+    p.add_argument("--revive-every", type=int, default=0,
+                   help="with --revive-dead: revive again every this many steps (0 = only at "
+                        "the start); Adam's moments for the changed weights are reset and the "
+                        "weight average takes the change")
+    p.add_argument("--revive-threshold", type=float, default=0.0,
+                   help="with --revive-dead: a unit counts as dead when it fires on at most this "
+                        "share of the sample's values (default 0: never)")
     p.add_argument("--train-batchnorm", action="store_true",
                    help="train with a BatchNorm after every convolution that feeds a ReLU: BN "
                         "conditions the optimisation of the small network, whose architecture "
@@ -196,6 +214,15 @@ def _hint(args, model: torch.nn.Module, teacher: torch.nn.Module | None,
     log.info("--hint-weight %g: adapter fitted on %d frames, relative hint loss at the start "
              "%.4f", args.hint_weight, len(pick), left)
     return hint
+
+
+def soft_label(teacher: torch.nn.Module, x: torch.Tensor, *, flip_average: bool) -> torch.Tensor:
+    """The teacher's steering for a batch; with ``flip_average`` made mirror-symmetric:
+    (t(x) - t(mirror(x))) / 2, which a mirrored frame answers with exactly the negated value."""
+    soft = teacher(x).view(-1)
+    if flip_average:
+        soft = 0.5 * (soft - teacher(torch.flip(x, dims=[3])).view(-1))
+    return soft
 
 
 def load_teacher(path: Path) -> torch.nn.Module:
@@ -316,16 +343,20 @@ def oversample_turns(train_idx: np.ndarray, labels: torch.Tensor, repeat: int,
 
 #: Training batches for the BN calibration from --init and the EMA's BN statistics.
 BN_STAT_BATCHES = 5
+#: training batches (un-augmented) a --revive-dead pass measures the units on
+REVIVE_SAMPLE_BATCHES = 10
 
 
 def _train_inputs(ds, tr_epoch: np.ndarray, n_batches: int, args,
-                  gen: torch.Generator):
-    """``n_batches`` random augmented training batches as network inputs (as in training)."""
+                  gen: torch.Generator, *, augment: bool = True):
+    """``n_batches`` random training batches as network inputs, augmented as in training
+    unless ``augment`` is False."""
     for _ in range(n_batches):
         idx = torch.from_numpy(tr_epoch)[torch.randint(len(tr_epoch), (args.batch_size,),
                                                        generator=gen)]
         x01 = ds.images[idx].float().div_(255.0)
-        x01, _ = D.augment_steering(x01, ds.steering[idx], p=args.aug_prob, generator=gen)
+        if augment:
+            x01, _ = D.augment_steering(x01, ds.steering[idx], p=args.aug_prob, generator=gen)
         yield ((x01 - D.STEERING_MEAN) / D.STEERING_STD).contiguous(
             memory_format=torch.channels_last)
 
@@ -355,6 +386,35 @@ def _batchnorm_model(plain: torch.nn.Module, args, ds, tr_epoch: np.ndarray) -> 
                  "plain| on a batch: eval %.2e, train mode %.2e, folded %.2e (label std %.3f)",
                  n, d_eval, d_train, d_fold, float(ds.steering[tr_epoch].std()))
     return model
+
+
+def _revive(args, model: torch.nn.Module, ds, tr_epoch: np.ndarray, step: int):
+    """One --revive-dead pass on REVIVE_SAMPLE_BATCHES un-augmented training batches."""
+    gen = torch.Generator().manual_seed(args.seed * 1000 + 777 + step)
+    batches = list(_train_inputs(ds, tr_epoch, REVIVE_SAMPLE_BATCHES, args, gen, augment=False))
+    try:
+        report = revive_dead_units(model, batches, threshold=args.revive_threshold,
+                                   generator=gen)
+    except ReviveError as e:
+        raise DualdriveError(f"--revive-dead: {e}") from None
+    log.info("--revive-dead at step %d: revived %d units (%s)", step, report.revived,
+             report.summary())
+    return report
+
+
+def _check_revive_args(args) -> None:
+    if not args.revive_dead:
+        if args.revive_every or args.revive_threshold:
+            raise DualdriveError("--revive-every / --revive-threshold: need --revive-dead")
+        return
+    if args.train_batchnorm:
+        raise DualdriveError("--revive-dead: not supported with --train-batchnorm (a BN would "
+                             "rescale the silenced units)")
+    if args.revive_every < 0:
+        raise DualdriveError(f"--revive-every: expected steps >= 0, found {args.revive_every}")
+    if not 0.0 <= args.revive_threshold < 0.5:
+        raise DualdriveError(f"--revive-threshold: expected a share in [0, 0.5), found "
+                             f"{args.revive_threshold}")
 
 
 def _check_resume_flags(path: Path, args) -> None:
@@ -408,12 +468,20 @@ def train(args: argparse.Namespace) -> dict:
     if args.init is not None and not args.resume:
         load_steering_weights(model, args.init, args.model)
         log.info("--init: weights from %s", args.init)
+    _check_revive_args(args)
+    if args.revive_dead and not args.resume:
+        _revive(args, model, ds, tr_epoch, 0)
     if args.train_batchnorm:
         model = _batchnorm_model(model, args, ds, tr_epoch)
     teacher = load_teacher(args.teacher) if args.teacher is not None else None
     if teacher is not None and not 0.0 <= args.distill_weight <= 1.0:
         raise DualdriveError(f"--distill-weight: expected a value in [0, 1], found "
                              f"{args.distill_weight}")
+    if args.teacher_flip_average and teacher is None:
+        raise DualdriveError("--teacher-flip-average: needs --teacher")
+    if args.teacher_flip_average and args.hint_weight:
+        raise DualdriveError("--teacher-flip-average: not with --hint-weight (the hint reads the "
+                             "teacher's pass on the frame as it is)")
     hint = _hint(args, model, teacher, ds, tr_epoch)
     opt = torch.optim.Adam(list(model.parameters())
                            + (list(hint.parameters()) if hint is not None else []),
@@ -465,7 +533,7 @@ def train(args: argparse.Namespace) -> dict:
             if teacher is not None:
                 with torch.no_grad(), (capture_output(first_dense(teacher))
                                        if hint is not None else nullcontext()) as tu:
-                    soft = teacher(x).view(-1)
+                    soft = soft_label(teacher, x, flip_average=args.teacher_flip_average)
                 w = args.distill_weight
                 loss = (1.0 - w) * loss + w * F.mse_loss(pred, soft)
                 if hint is not None:
@@ -478,6 +546,12 @@ def train(args: argparse.Namespace) -> dict:
             if ema is not None:
                 ema.update(model)
             step += 1
+            if args.revive_dead and args.revive_every and step % args.revive_every == 0:
+                report = _revive(args, model, ds, tr_epoch, step)
+                reset_optimizer_state(opt, report)
+                if ema is not None:
+                    copy_touched(ema.model, model, report)
+                model.train()
             tot += float(loss) * len(idx)
             n += len(idx)
             if hasattr(it, "set_postfix"):
