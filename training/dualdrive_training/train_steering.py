@@ -25,6 +25,7 @@ from .errors import CheckpointError, DualdriveError
 from .hints import DenseHint, capture_output, first_dense
 from .models import (ABLATION_OF, STEERING_MODELS, build_steering_model, count_parameters,
                      widen_from)
+from .expand import MAX_POINTWISE_POSITIONS, ExpansionError, LinearExpansion
 from .reparam import BatchNormTrainer
 from .revive import ReviveError, copy_touched, reset_optimizer_state, revive_dead_units
 from .trainutil import (CsvLog, Schedule, Timer, batches, checkpoint_epoch, load_checkpoint,
@@ -139,6 +140,17 @@ def build_parser() -> argparse.ArgumentParser:
                         "the statistics of a few training batches (the same function). With "
                         "--ema-decay, the average's BN statistics are recomputed before each "
                         "validation")
+    p.add_argument("--expand-dense", type=int, default=0, metavar="RATE",
+                   help="train every dense layer as a product of two factors (rate x its outputs "
+                        "wide, no nonlinearity between; ExpandNets): the same function class, "
+                        "a better-conditioned optimisation for the small network. Multiplied "
+                        "back at every checkpoint, so validation, best.pt and the export are the "
+                        "plain architecture (same parameters); last.pt keeps the factors for "
+                        "--resume. Starts from --init as the same function. 0: off")
+    p.add_argument("--expand-pointwise", type=int, default=0, metavar="RATE",
+                   help="with --expand-dense: also expand the 1x1 convolutions on maps of at "
+                        f"most {MAX_POINTWISE_POSITIONS} positions (the larger maps would "
+                        "multiply the training cost). 0: off")
     p.add_argument("--export-dir", type=Path, default=None,
                    help="after training, export <model>.onnx + fixtures into this directory "
                         "(e.g. models)")
@@ -388,6 +400,35 @@ def _batchnorm_model(plain: torch.nn.Module, args, ds, tr_epoch: np.ndarray) -> 
     return model
 
 
+def _expanded_model(plain: torch.nn.Module, args) -> LinearExpansion:
+    """The --expand-dense training network around ``plain`` (the same function)."""
+    try:
+        model = LinearExpansion(plain, args.expand_dense, args.expand_pointwise,
+                                seed=args.seed * 1000 + 888)
+    except ExpansionError as e:
+        raise DualdriveError(f"--expand-dense / --expand-pointwise: {e}") from None
+    model = model.to(memory_format=torch.channels_last)
+    log.info("--expand-dense %d --expand-pointwise %d: %s trained as factor pairs (%d "
+             "parameters while training), multiplied back at every checkpoint (%d parameters)",
+             args.expand_dense, args.expand_pointwise, ", ".join(model.expanded),
+             count_parameters(model), count_parameters(plain))
+    return model
+
+
+def _expanding(args) -> bool:
+    if args.expand_pointwise and not args.expand_dense:
+        raise DualdriveError("--expand-pointwise: needs --expand-dense")
+    if args.expand_dense < 0 or args.expand_pointwise < 0:
+        raise DualdriveError(f"--expand-dense / --expand-pointwise: expected rates >= 0, found "
+                             f"{args.expand_dense} / {args.expand_pointwise}")
+    if args.expand_dense:
+        for flag, on in (("--train-batchnorm", args.train_batchnorm),
+                         ("--revive-dead", args.revive_dead), ("--hint-weight", args.hint_weight)):
+            if on:
+                raise DualdriveError(f"--expand-dense: not supported with {flag}")
+    return args.expand_dense > 0
+
+
 def _revive(args, model: torch.nn.Module, ds, tr_epoch: np.ndarray, step: int):
     """One --revive-dead pass on REVIVE_SAMPLE_BATCHES un-augmented training batches."""
     gen = torch.Generator().manual_seed(args.seed * 1000 + 777 + step)
@@ -424,6 +465,11 @@ def _check_resume_flags(path: Path, args) -> None:
         raise CheckpointError(
             f"{path}: the run was trained {'with' if had else 'without'} --train-batchnorm; "
             f"resume it {'with' if had else 'without'} the flag")
+    had_expand = list(ck.get("expand", [0, 0]))
+    if had_expand != [args.expand_dense, args.expand_pointwise]:
+        raise CheckpointError(
+            f"{path}: the run was trained with --expand-dense {had_expand[0]} --expand-pointwise "
+            f"{had_expand[1]}; resume it with the same rates")
     had_hint = "hint_adapter" in ck
     if had_hint != (args.hint_weight != 0.0):
         raise CheckpointError(
@@ -469,10 +515,13 @@ def train(args: argparse.Namespace) -> dict:
         load_steering_weights(model, args.init, args.model)
         log.info("--init: weights from %s", args.init)
     _check_revive_args(args)
+    expanding = _expanding(args)
     if args.revive_dead and not args.resume:
         _revive(args, model, ds, tr_epoch, 0)
     if args.train_batchnorm:
         model = _batchnorm_model(model, args, ds, tr_epoch)
+    if expanding:
+        model = _expanded_model(model, args)
     teacher = load_teacher(args.teacher) if args.teacher is not None else None
     if teacher is not None and not 0.0 <= args.distill_weight <= 1.0:
         raise DualdriveError(f"--distill-weight: expected a value in [0, 1], found "
@@ -567,6 +616,8 @@ def train(args: argparse.Namespace) -> dict:
                     ds, tr_epoch, BN_STAT_BATCHES, args,
                     torch.Generator().manual_seed(args.seed * 1000 + 500 + epoch)))
             scored = scored.fold().to(memory_format=torch.channels_last)
+        elif expanding:
+            scored = scored.fold().to(memory_format=torch.channels_last)
         if len(va):
             pv = predict(scored, ds.images, va)
             val_mse = float(((pv - y_all[va]) ** 2).mean())
@@ -587,6 +638,8 @@ def train(args: argparse.Namespace) -> dict:
                                                  "selected_by": args.select_by},
                                      last_extra={"torch_rng": torch.get_rng_state(),
                                                  "train_batchnorm": args.train_batchnorm,
+                                                 "expand": [args.expand_dense,
+                                                            args.expand_pointwise],
                                                  **({"hint_adapter": hint.state_dict()}
                                                     if hint is not None else {}),
                                                  **({"ema": ema.model.state_dict()}
@@ -600,7 +653,7 @@ def train(args: argparse.Namespace) -> dict:
     log.info("training stopped: %s", stopped)
 
     best_path = out / "best.pt"
-    if args.train_batchnorm:  # best.pt is the folded (plain) network
+    if args.train_batchnorm or expanding:  # best.pt is the folded (plain) network
         model = (ema.model if ema is not None else model).fold()
     if best_path.is_file():
         model.load_state_dict(load_checkpoint(best_path, kind="steering",
